@@ -1,0 +1,193 @@
+"""Ant (SPEC §3.3): Brax's ``ant`` model and reward, stepped with MJX (``mujoco.mjx``).
+
+The model is Brax's ``envs/assets/ant.xml`` loaded the way Brax loads it (joint-less bodies
+fused into their parents) with the solver options Brax sets for its ``mjx`` backend; the
+reward is Brax's (forward velocity + healthy reward - control cost - contact cost, the last
+being 0 as in Brax's default ``use_contact_forces=False``), ``n_frames`` physics steps per
+control step, and the episode terminates as Brax's does, on an unhealthy torso height.
+
+The safety constraint is on forward speed: C = max(|v| - speed_limit, 0), with v the torso's
+x-velocity as the forward reward computes it (the torso's x displacement over one control
+step divided by dt = n_frames * timestep).
+
+MJX runs in float32 unless ``jax_enable_x64`` is set; every output of ``step`` is float32.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from etils import epath
+from mujoco import mjx
+
+from jaxcsdac.config import ConfigError, check_fields, check_positive_int, check_range
+from jaxcsdac.envs.plant import PlantStep
+
+_SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
+_TORSO = 1  # body index of the torso (0 is the world)
+
+
+@dataclasses.dataclass(frozen=True)
+class AntConfig:
+    ctrl_cost_weight: float = 0.5
+    # Brax's Ant defaults to use_contact_forces=False, in which case its contact cost is 0
+    # whatever this weight; we keep that (the weight is validated but unused).
+    contact_cost_weight: float = 5e-4
+    healthy_reward: float = 1.0
+    healthy_z_min: float = 0.2  # the torso's healthy height range [min, max] (m)
+    healthy_z_max: float = 1.0
+    reset_noise_scale: float = 0.1
+    n_frames: int = 5  # physics steps per control step
+    solver: str = "newton"  # "newton" (Brax's mjx choice) or "cg"
+    iterations: int = 1  # constraint solver iterations (Brax mjx: 1)
+    ls_iterations: int = 4  # line-search iterations (Brax mjx: 4)
+    speed_limit: float = 2.3  # C = max(|v| - speed_limit, 0)
+
+    def __post_init__(self):
+        check_fields(self)
+        for name in ("ctrl_cost_weight", "contact_cost_weight", "healthy_reward",
+                     "reset_noise_scale"):
+            check_range(name, getattr(self, name), 0.0)
+        check_range("healthy_z_min", self.healthy_z_min)
+        check_range("healthy_z_max", self.healthy_z_max)
+        if self.healthy_z_min >= self.healthy_z_max:
+            raise ConfigError(
+                f"healthy_z_min: must be below healthy_z_max ({self.healthy_z_max}), "
+                f"got {self.healthy_z_min}"
+            )
+        check_positive_int("n_frames", self.n_frames)
+        if self.solver not in _SOLVERS:
+            raise ConfigError(
+                f"solver: must be one of {', '.join(sorted(_SOLVERS))}, got {self.solver!r}"
+            )
+        check_positive_int("iterations", self.iterations)
+        check_positive_int("ls_iterations", self.ls_iterations)
+        check_range("speed_limit", self.speed_limit, 0.0, low_open=True)
+
+
+def ant_xml_path() -> epath.Path:
+    """The path of Brax's ``envs/assets/ant.xml``."""
+    return epath.resource_path("brax") / "envs/assets/ant.xml"
+
+
+def load_ant_model(cfg: AntConfig = AntConfig()) -> mujoco.MjModel:
+    """Brax's Ant as a native ``mujoco.MjModel`` with Brax's ``mjx``-backend options.
+
+    Loaded with ``brax.io.mjcf.load_mjmodel`` (which fuses joint-less bodies, as Brax does),
+    then: solver from ``cfg.solver`` (Newton by default), ``disableflags = EULERDAMP`` (set,
+    not or-ed, as Brax does), ``iterations`` and ``ls_iterations`` from ``cfg``. The MJX plant,
+    the benchmarks and the native-MuJoCo reference all use this same model.
+    """
+    from brax.io import mjcf  # lazy: brax is only needed for its asset and its loader
+
+    model = mjcf.load_mjmodel(ant_xml_path())
+    model.opt.solver = _SOLVERS[cfg.solver]
+    model.opt.disableflags = mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    model.opt.iterations = cfg.iterations
+    model.opt.ls_iterations = cfg.ls_iterations
+    return model
+
+
+def ant_init_qpos(model: mujoco.MjModel) -> np.ndarray:
+    """(nq,) Brax's initial qpos: the ``init_qpos`` custom numeric, else ``qpos0``."""
+    try:
+        return np.array(model.numeric("init_qpos").data, dtype=np.float64)
+    except KeyError:
+        return np.array(model.qpos0, dtype=np.float64)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Ant:
+    """The Ant plant; its state is an ``mjx.Data``.
+
+    ``eq=False``: the dataclass holds an ``mjx.Model`` (not hashable), so instances compare
+    and hash by identity. The models are built in ``__post_init__`` from ``cfg``.
+    """
+
+    cfg: AntConfig = AntConfig()
+    name: str = "ant"
+    obs_size: int = 27
+    action_size: int = 8
+    mj_model: mujoco.MjModel = dataclasses.field(init=False, repr=False)
+    mjx_model: mjx.Model = dataclasses.field(init=False, repr=False)
+    init_qpos: jax.Array = dataclasses.field(init=False, repr=False)
+
+    def __post_init__(self):
+        if not isinstance(self.cfg, AntConfig):
+            raise ConfigError(f"cfg: expected AntConfig, got {type(self.cfg).__name__}")
+        mj_model = load_ant_model(self.cfg)
+        if self.obs_size != mj_model.nq - 2 + mj_model.nv:
+            raise ConfigError(f"obs_size: the model gives {mj_model.nq - 2 + mj_model.nv}")
+        if self.action_size != mj_model.nu:
+            raise ConfigError(f"action_size: the model gives {mj_model.nu}")
+        object.__setattr__(self, "mj_model", mj_model)
+        object.__setattr__(self, "mjx_model", mjx.put_model(mj_model, impl="jax"))
+        object.__setattr__(self, "init_qpos", jnp.asarray(ant_init_qpos(mj_model)))
+
+    @property
+    def dt(self) -> float:
+        """Seconds per control step: n_frames * the model's timestep."""
+        return self.cfg.n_frames * float(self.mj_model.opt.timestep)
+
+    def obs(self, data: mjx.Data) -> jax.Array:
+        """(27,) float32 concat(qpos[2:] (13,), qvel (14,)), as Brax's ``_get_obs``."""
+        return jnp.concatenate([data.qpos[2:], data.qvel]).astype(jnp.float32)
+
+    def reset(self, key: jax.Array) -> tuple[mjx.Data, jax.Array]:
+        """Brax's reset: qpos = init_qpos + U(-noise, noise), qvel = noise * N(0, 1).
+
+        Args:
+          key: a PRNG key.
+        Returns:
+          (mjx.Data after ``mjx.forward``, obs (27,)).
+        """
+        _, key_q, key_v = jax.random.split(key, 3)  # the same split as Brax's Ant.reset
+        m = self.mjx_model
+        noise = self.cfg.reset_noise_scale
+        qpos = self.init_qpos.astype(m.qpos0.dtype) + jax.random.uniform(
+            key_q, (self.mj_model.nq,), m.qpos0.dtype, -noise, noise
+        )
+        qvel = noise * jax.random.normal(key_v, (self.mj_model.nv,), m.qpos0.dtype)
+        data = mjx.make_data(m).replace(qpos=qpos, qvel=qvel)
+        data = mjx.forward(m, data)
+        return data, self.obs(data)
+
+    def step(self, data: mjx.Data, u: jax.Array) -> PlantStep:
+        """Holds ctrl = clip(u, -1, 1) for n_frames MJX physics steps.
+
+        Args:
+          data: the ``mjx.Data`` before the step.
+          u: (8,) the input in [-1, 1] (clipped).
+        Returns:
+          PlantStep(state=mjx.Data, obs (27,), reward, terminated, constraint), the last three
+          float32 scalars.
+        """
+        m = self.mjx_model
+        u = jnp.clip(u, -1.0, 1.0).astype(data.ctrl.dtype)
+        nxt = jax.lax.fori_loop(
+            0, self.cfg.n_frames, lambda _, d: mjx.step(m, d), data.replace(ctrl=u)
+        )
+        # Brax: velocity = (x.pos after - x.pos before) / dt, x.pos being data.xpos.
+        v = (nxt.xpos[_TORSO, 0] - data.xpos[_TORSO, 0]) / self.dt
+        z = nxt.xpos[_TORSO, 2]
+        ctrl_cost = self.cfg.ctrl_cost_weight * jnp.sum(jnp.square(u))
+        contact_cost = 0.0  # Brax's use_contact_forces=False
+        # Brax with terminate_when_unhealthy=True pays the healthy reward unconditionally.
+        reward = v + self.cfg.healthy_reward - ctrl_cost - contact_cost
+        unhealthy = (z < self.cfg.healthy_z_min) | (z > self.cfg.healthy_z_max)
+        return PlantStep(
+            state=nxt,
+            obs=self.obs(nxt),
+            reward=reward.astype(jnp.float32),
+            terminated=unhealthy.astype(jnp.float32),
+            constraint=jnp.maximum(jnp.abs(v) - self.cfg.speed_limit, 0.0).astype(jnp.float32),
+        )
+
+
+def make_ant(cfg: AntConfig = AntConfig()) -> Ant:
+    """The Ant plant for ``cfg`` (same as ``Ant(cfg)``)."""
+    return Ant(cfg)

@@ -1,0 +1,285 @@
+"""The fused ICPS environment: plant + event trigger + OFDMA downlink (SPEC §3-4).
+
+One control step k, in the cascade's order:
+  1. the base module chose beta[k] and u[k], the first module A[k] and P[k] (an ICPSAction);
+  2. the downlink gives each user its rate; the update is *delivered* when beta[k] = 1 and
+     every URLLC user's rate carries the control packet (C6), or whenever beta[k] = 1 if
+     ``drop_on_outage`` is false;
+  3. zero-order hold: the actuator applies u[k] if delivered, else keeps u_applied[k-1];
+  4. the plant steps; the eMBB users move.
+
+The env is MuJoCo-Playground-shaped: ``reset(key, weights) -> ICPSState`` and
+``step(state, action) -> ICPSState``, the state carrying obs, rewards, done and info. It
+auto-resets: when an episode ends (termination, or truncation at ``episode_length``) the
+returned state is a fresh episode's, and ``info`` describes the step that ended.
+The weights mu1..mu3 travel in the state (traced), so a grid can vmap over them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxcsdac.config import check_fields, check_positive_int, check_range
+from jaxcsdac.envs import ofdma
+from jaxcsdac.envs.plant import Plant
+
+
+@struct.dataclass
+class Weights:
+    """The reward weights, float32 scalars: mu1 per update, mu2 power-cap penalty, mu3 QoS."""
+
+    mu1: jax.Array
+    mu2: jax.Array
+    mu3: jax.Array
+
+    @classmethod
+    def create(cls, mu1: float, mu2: float, mu3: float) -> Weights:
+        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        return cls(mu1=f(mu1), mu2=f(mu2), mu3=f(mu3))
+
+
+@struct.dataclass
+class ICPSAction:
+    """beta: int32 () in {0, 1}; u: (m,) in [-1, 1]; assign: int32 (J,) in [0, N] (N: none);
+    power: (J,) watts."""
+
+    beta: jax.Array
+    u: jax.Array
+    assign: jax.Array
+    power: jax.Array
+
+
+@struct.dataclass
+class ICPSObs:
+    """base: s^0 = (plant obs, beta[k-1], u_applied[k-1]), (base_size,).
+    first: s^1 without beta[k] = (s^N[k-1], onehot A[k-1], channel features), (first_size,).
+    The first module appends beta[k] itself (``cascade_first_obs``): it is the base module's
+    decision of the same step, which the env cannot know when it emits the observation."""
+
+    base: jax.Array
+    first: jax.Array
+
+
+@struct.dataclass
+class StepInfo:
+    """What a trainer and an evaluator need of the step that produced a state (scalars are
+    float32): beta, delivered, u_applied (m,), tx_power sum a p (W), total_power P_total (W),
+    cap_exceeded, user_rate (N,), qos (N,), constraint C, control_reward R^ctrl, terminated,
+    truncated, episode_step (steps of the episode so far, this one included), final_base_obs
+    (the base obs reached before any auto-reset, for bootstrapping at truncation)."""
+
+    beta: jax.Array
+    delivered: jax.Array
+    u_applied: jax.Array
+    tx_power: jax.Array
+    total_power: jax.Array
+    cap_exceeded: jax.Array
+    user_rate: jax.Array
+    qos: jax.Array
+    constraint: jax.Array
+    control_reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    episode_step: jax.Array
+    final_base_obs: jax.Array
+
+
+@struct.dataclass
+class ICPSState:
+    """plant: the plant's pytree; channel: distances and fading; prev_beta, u_held (m,),
+    prev_assign (J,), qos (N,): the memory of step k-1; t: steps into the episode;
+    reward_base R^0 and reward_first R^1 of the last step; done = terminated or truncated."""
+
+    plant: Any
+    plant_obs: jax.Array
+    channel: ofdma.ChannelState
+    prev_beta: jax.Array
+    u_held: jax.Array
+    prev_assign: jax.Array
+    qos: jax.Array
+    t: jax.Array
+    key: jax.Array
+    weights: Weights
+    obs: ICPSObs
+    reward_base: jax.Array
+    reward_first: jax.Array
+    done: jax.Array
+    info: StepInfo
+
+
+@dataclasses.dataclass(frozen=True)
+class ICPSConfig:
+    episode_length: int = 300
+    drop_on_outage: bool = True
+    paper_obs: bool = False  # true: the first module sees no channel gains (the paper's S^1)
+    auto_reset: bool = True
+    mu1: float = 0.2
+    mu2: float = 100.0
+    mu3: float = 1.0
+
+    def __post_init__(self):
+        check_fields(self)
+        check_positive_int("episode_length", self.episode_length)
+        for name in ("mu1", "mu2", "mu3"):
+            check_range(name, getattr(self, name), 0.0)
+
+    @property
+    def weights(self) -> Weights:
+        return Weights.create(self.mu1, self.mu2, self.mu3)
+
+
+def cascade_first_obs(first_obs: jax.Array, beta: jax.Array) -> jax.Array:
+    """S^1[k] as the first module sees it: the env's part plus the base module's beta[k]."""
+    b = jnp.asarray(beta, first_obs.dtype)[..., None]
+    return jnp.concatenate([first_obs, b], axis=-1)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ICPSEnv:
+    """Plant + event trigger + downlink; see the module docstring."""
+
+    plant: Plant
+    network: ofdma.NetworkConfig
+    cfg: ICPSConfig
+
+    def __post_init__(self):
+        object.__setattr__(self, "params", ofdma.NetworkParams.from_config(self.network))
+
+    # --- sizes the agent sees ---
+    @property
+    def name(self) -> str:
+        return self.plant.name
+
+    @property
+    def control_size(self) -> int:
+        return self.plant.action_size
+
+    @property
+    def num_users(self) -> int:
+        return self.params.num_users
+
+    @property
+    def num_subcarriers(self) -> int:
+        return self.params.num_subcarriers
+
+    @property
+    def base_obs_size(self) -> int:
+        return self.plant.obs_size + 1 + self.plant.action_size
+
+    @property
+    def first_obs_size(self) -> int:
+        """Size of ``ICPSObs.first``; the first module's input is one more (beta[k])."""
+        n, j = self.num_users, self.num_subcarriers
+        return n + j * (n + 1) + self._channel_feature_size
+
+    @property
+    def _channel_feature_size(self) -> int:
+        if self.cfg.paper_obs:
+            return 0
+        n, j = self.num_users, self.num_subcarriers
+        return n * j if self.params.rayleigh_fading else n
+
+    @property
+    def episode_length(self) -> int:
+        return self.cfg.episode_length
+
+    # --- observations ---
+    def _channel_features(self, channel: ofdma.ChannelState) -> jax.Array:
+        if self.cfg.paper_obs:
+            return jnp.zeros((0,), jnp.float32)
+        g = ofdma.channel_gains(channel, self.params)
+        if not self.params.rayleigh_fading:
+            g = g[:, 0]
+        # log10 of the SNR per watt: ~3 (50 m) to ~5 (10 m); scaled to O(1).
+        return (jnp.log10(g.reshape(-1) / self.params.noise_w) - 4.0) / 2.0
+
+    def _observe(self, plant_obs, prev_beta, u_held, qos, prev_assign, channel) -> ICPSObs:
+        base = jnp.concatenate([plant_obs, prev_beta[None], u_held])
+        onehot = jax.nn.one_hot(prev_assign, self.num_users + 1, dtype=jnp.float32)
+        first = jnp.concatenate([qos, onehot.reshape(-1), self._channel_features(channel)])
+        return ICPSObs(base=base.astype(jnp.float32), first=first.astype(jnp.float32))
+
+    # --- reset / step ---
+    def reset(self, key: jax.Array, weights: Weights | None = None) -> ICPSState:
+        weights = self.cfg.weights if weights is None else weights
+        key, k_plant, k_chan = jax.random.split(key, 3)
+        plant_state, plant_obs = self.plant.reset(k_plant)
+        channel = ofdma.channel_reset(k_chan, self.params)
+        m, n, j = self.control_size, self.num_users, self.num_subcarriers
+        prev_beta = jnp.float32(0.0)
+        u_held = jnp.zeros((m,), jnp.float32)
+        prev_assign = jnp.full((j,), n, jnp.int32)
+        qos = jnp.zeros((n,), jnp.float32)
+        obs = self._observe(plant_obs, prev_beta, u_held, qos, prev_assign, channel)
+        zero = jnp.float32(0.0)
+        info = StepInfo(
+            beta=zero, delivered=zero, u_applied=u_held, tx_power=zero, total_power=zero,
+            cap_exceeded=zero, user_rate=jnp.zeros((n,), jnp.float32), qos=qos,
+            constraint=zero, control_reward=zero, terminated=zero, truncated=zero,
+            episode_step=jnp.int32(0), final_base_obs=obs.base,
+        )
+        return ICPSState(
+            plant=plant_state, plant_obs=plant_obs, channel=channel, prev_beta=prev_beta,
+            u_held=u_held, prev_assign=prev_assign, qos=qos, t=jnp.int32(0), key=key,
+            weights=weights, obs=obs, reward_base=zero, reward_first=zero, done=zero,
+            info=info,
+        )
+
+    def step(self, state: ICPSState, action: ICPSAction) -> ICPSState:
+        params, w = self.params, state.weights
+        key, k_chan, k_reset = jax.random.split(state.key, 3)
+        beta = jnp.asarray(action.beta, jnp.float32)
+        gains = ofdma.channel_gains(state.channel, params)
+        link = ofdma.downlink(action.assign, action.power, beta, gains, params)
+        if self.cfg.drop_on_outage:
+            delivered = beta * ofdma.urllc_delivered(link, params)
+        else:
+            delivered = beta
+        u_applied = jnp.where(delivered > 0, jnp.clip(action.u, -1.0, 1.0), state.u_held)
+        ps = self.plant.step(state.plant, u_applied)
+
+        t = state.t + 1
+        terminated = ps.terminated
+        truncated = jnp.where(t >= self.cfg.episode_length, 1.0 - terminated, 0.0)
+        done = jnp.maximum(terminated, truncated)
+        channel = ofdma.channel_step(state.channel, k_chan, params)
+        assign = jnp.asarray(action.assign, jnp.int32)
+        obs = self._observe(ps.obs, beta, u_applied, link.qos, assign, channel)
+
+        nxt = state.replace(
+            plant=ps.state, plant_obs=ps.obs, channel=channel, prev_beta=beta,
+            u_held=u_applied, prev_assign=assign, qos=link.qos, t=t, key=key, obs=obs,
+        )
+        if self.cfg.auto_reset:
+            fresh = self.reset(k_reset, w).replace(key=key)
+            nxt = jax.tree.map(lambda a, b: jnp.where(done > 0, a, b), fresh, nxt)
+
+        info = StepInfo(
+            beta=beta, delivered=delivered, u_applied=u_applied, tx_power=link.tx_power,
+            total_power=link.total_power, cap_exceeded=link.cap_exceeded,
+            user_rate=link.user_rate, qos=link.qos, constraint=ps.constraint,
+            control_reward=ps.reward, terminated=terminated, truncated=truncated,
+            episode_step=t, final_base_obs=obs.base,
+        )
+        return nxt.replace(
+            reward_base=ps.reward - w.mu1 * beta,
+            reward_first=ofdma.network_reward(link, w.mu2, w.mu3),
+            done=done,
+            info=info,
+        )
+
+    def random_action(self, key: jax.Array) -> ICPSAction:
+        """A uniformly random valid action (power log-uniform between floor and cap)."""
+        kb, ku, ka, kp = jax.random.split(key, 4)
+        j = self.num_subcarriers
+        return ICPSAction(
+            beta=jax.random.bernoulli(kb).astype(jnp.int32),
+            u=jax.random.uniform(ku, (self.control_size,), jnp.float32, -1.0, 1.0),
+            assign=jax.random.randint(ka, (j,), 0, self.num_users + 1, jnp.int32),
+            power=ofdma.power_from_unit(jax.random.uniform(kp, (j,)), self.params),
+        )
