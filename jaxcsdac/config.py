@@ -7,6 +7,7 @@ value fails with one readable line naming the key before anything is traced or c
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 from typing import Any
 
@@ -77,21 +78,27 @@ def check_fields(cfg: Any, prefix: str = "") -> None:
             check_type(prefix + name, value, kind)
 
 
-def split_overrides(
-    overrides: dict[str, Any], groups: dict[str, type], what: str
-) -> dict[str, dict[str, Any]]:
-    """Sorts flat ``key=value`` overrides into the dataclass each key belongs to.
+def field_names(cls: type) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)}
 
-    Raises ConfigError naming the first unknown key.
+
+def split_overrides(
+    overrides: dict[str, Any], groups: dict[str, type | set[str]], what: str
+) -> dict[str, dict[str, Any]]:
+    """Sorts flat ``key=value`` overrides into the group (a dataclass, or a set of key
+    names) each key belongs to; the first group naming a key owns it.
+
+    Raises ConfigError naming the first unknown key (and the closest known ones).
     """
     owners: dict[str, str] = {}
-    for group, cls in groups.items():
-        for f in dataclasses.fields(cls):
-            owners.setdefault(f.name, group)
+    for group, keys in groups.items():
+        for name in keys if isinstance(keys, set) else field_names(keys):
+            owners.setdefault(name, group)
     out: dict[str, dict[str, Any]] = {g: {} for g in groups}
     for key, value in overrides.items():
         if key not in owners:
-            known = ", ".join(sorted(owners))
-            raise ConfigError(f"unknown {what} key {key!r}; known keys: {known}")
+            close = difflib.get_close_matches(str(key), list(owners), n=3)
+            hint = f"; did you mean {' or '.join(close)}?" if close else ""
+            raise ConfigError(f"unknown {what} key {key!r}{hint}")
         out[owners[key]][key] = value
     return out

@@ -1,0 +1,1 @@
+"""CSDAC's learners: networks, PPO pieces, the Lyapunov critic and lambda, the agent."""

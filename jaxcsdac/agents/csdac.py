@@ -1,0 +1,246 @@
+"""The CSDAC agent (Section III): acting in cascade and the losses of both modules.
+
+Base module (DAC over beta and u): pi_H0 and pi_L0 are PPO actors on the same samples
+(Lemmas 3-4, Theorem 2) with one critic V^0; both actor losses add lambda * Delta, Delta
+the Lyapunov decrease term of Theorem 1 computed with a' drawn from the current policies at
+s' (reparameterized u', expectation over beta'), so its gradient reaches both actors.
+First module (DAC over A and P): pi_H1 and pi_L1 are PPO actors with critic V^1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxcsdac.agents import lyapunov, ppo
+from jaxcsdac.agents.networks import CSDACNetworks, NetworkSizes
+from jaxcsdac.envs.icps import cascade_first_obs
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """The loss hyperparameters (validated by the trainer's config)."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    clip_eps: float = 0.2
+    entropy_coef: float = 0.01  # on the discrete policies pi_H0 and pi_H1
+    value_loss: str = "abs"  # "abs" (the paper) or "squared"
+    alpha3: float = 0.1
+    rho: float = 0.0
+    lyapunov: bool = True  # false: lambda fixed at 0 (the unconstrained ablation)
+    lyapunov_target: str = "cost"  # "cost": C(s,a); "discounted": C + gamma_l Gamma_C'
+    lyapunov_discount: float = 0.99
+    lambda_init: float = 1.0
+    lambda_lr: float = 0.05
+    lambda_max: float = 100.0
+    periodic: bool = False  # beta = 1 at every step (the time-triggered baseline)
+    power_init: float = 0.5  # initial mean unit power level (0.5: about -8 dBm)
+    u_log_std: float = -0.5
+    power_log_std: float = -2.0
+
+
+@struct.dataclass
+class Decision:
+    """One cascade decision; leading batch dims allowed. power_level: (J,) unit levels,
+    which the env maps to watts. log-probs are those of the behaviour policies."""
+
+    beta: jax.Array
+    u_raw: jax.Array
+    assign: jax.Array
+    power_level: jax.Array
+    logp_h0: jax.Array
+    logp_l0: jax.Array
+    logp_h1: jax.Array
+    logp_l1: jax.Array
+    v0: jax.Array
+    v1: jax.Array
+
+
+@struct.dataclass
+class Batch:
+    """Training samples, flattened (S, ...). Observations are normalized; obs1 lacks beta."""
+
+    obs0: jax.Array
+    obs1: jax.Array
+    next_obs0: jax.Array
+    beta: jax.Array
+    u_raw: jax.Array
+    u_applied: jax.Array
+    assign: jax.Array
+    power_level: jax.Array
+    logp_h0: jax.Array
+    logp_l0: jax.Array
+    logp_h1: jax.Array
+    logp_l1: jax.Array
+    adv0: jax.Array
+    target0: jax.Array
+    adv1: jax.Array
+    target1: jax.Array
+    constraint: jax.Array
+    terminated: jax.Array
+    replay: jax.Array  # 1 where the sample is in D^Lambda
+
+
+class CSDACAgent:
+    """Stateless: parameters are passed in; ``nets`` holds the flax modules."""
+
+    def __init__(self, sizes: NetworkSizes, cfg: AgentConfig):
+        self.sizes, self.cfg = sizes, cfg
+        self.nets = CSDACNetworks(sizes, cfg.hidden, cfg.power_init, cfg.u_log_std,
+                                  cfg.power_log_std)
+
+    def init(self, key: jax.Array) -> dict:
+        return self.nets.init(key)
+
+    # --- the four policies ---
+    def _control_input(self, obs0, beta):
+        return jnp.concatenate([obs0, jnp.asarray(beta, obs0.dtype)[..., None]], -1)
+
+    def _power_input(self, obs1_full, assign):
+        onehot = jax.nn.one_hot(assign, self.sizes.num_users + 1)
+        return jnp.concatenate([obs1_full, onehot.reshape(assign.shape[:-1] + (-1,))], -1)
+
+    def _assigned(self, assign):
+        return (assign < self.sizes.num_users).astype(jnp.float32)
+
+    def act(self, params: dict, obs0: jax.Array, obs1: jax.Array, key: jax.Array,
+            deterministic: bool = False) -> Decision:
+        """The cascade for one env (vmap it): beta, then u, then A given beta, then P."""
+        nets = self.nets
+        kb, ku, ka, kp = jax.random.split(key, 4)
+        logits0 = nets.base_policy.apply(params["pi_h0"], obs0)
+        if self.cfg.periodic:
+            beta = jnp.int32(1)
+        elif deterministic:
+            beta = jnp.argmax(logits0).astype(jnp.int32)
+        else:
+            beta = jax.random.categorical(kb, logits0).astype(jnp.int32)
+        mean_u, log_std_u = nets.control_policy.apply(
+            params["pi_l0"], self._control_input(obs0, beta))
+        noise_u = jax.random.normal(ku, mean_u.shape)
+        u_raw = mean_u if deterministic else mean_u + jnp.exp(log_std_u) * noise_u
+
+        obs1_full = cascade_first_obs(obs1, beta)
+        logits1 = nets.subcarrier_policy.apply(params["pi_h1"], obs1_full)
+        if deterministic:
+            assign = jnp.argmax(logits1, -1).astype(jnp.int32)
+        else:
+            assign = jax.random.categorical(ka, logits1).astype(jnp.int32)
+        mean_p, log_std_p = nets.power_policy.apply(
+            params["pi_l1"], self._power_input(obs1_full, assign))
+        noise_p = jax.random.normal(kp, mean_p.shape)
+        level = mean_p if deterministic else mean_p + jnp.exp(log_std_p) * noise_p
+
+        return Decision(
+            beta=beta,
+            u_raw=u_raw,
+            assign=assign,
+            power_level=level,
+            logp_h0=ppo.categorical_log_prob(logits0, beta),
+            logp_l0=ppo.gaussian_log_prob(u_raw, mean_u, log_std_u).sum(-1),
+            logp_h1=ppo.categorical_log_prob(logits1, assign).sum(-1),
+            logp_l1=(ppo.gaussian_log_prob(level, mean_p, log_std_p)
+                     * self._assigned(assign)).sum(-1),
+            v0=nets.base_value.apply(params["v0"], obs0)[0],
+            v1=nets.first_value.apply(params["v1"], obs1_full)[0],
+        )
+
+    def base_value(self, params: dict, obs0: jax.Array) -> jax.Array:
+        return self.nets.base_value.apply(params["v0"], obs0)[..., 0]
+
+    def first_value(self, params: dict, obs1_full: jax.Array) -> jax.Array:
+        return self.nets.first_value.apply(params["v1"], obs1_full)[..., 0]
+
+    # --- losses ---
+    def expected_lyapunov(self, params: dict, gamma_params: dict, obs0: jax.Array,
+                          u_held: jax.Array, key: jax.Array) -> jax.Array:
+        """Gamma(s) = E_{beta ~ pi_H0, u ~ pi_L0} Gamma_C(s, beta, u): beta = 0 keeps the held
+        input; beta = 1 sends a reparameterized u. Differentiable in both actors."""
+        nets = self.nets
+        probs = jax.nn.softmax(nets.base_policy.apply(params["pi_h0"], obs0))
+        ones = jnp.ones(obs0.shape[:-1], jnp.int32)
+        mean_u, log_std_u = nets.control_policy.apply(
+            params["pi_l0"], self._control_input(obs0, ones))
+        u_new = mean_u + jnp.exp(log_std_u) * jax.random.normal(key, mean_u.shape)
+        u_new = jnp.clip(u_new, -1.0, 1.0)
+        g_hold = nets.lyapunov_critic.apply(gamma_params, obs0, 0 * ones, u_held)
+        g_send = nets.lyapunov_critic.apply(gamma_params, obs0, ones, u_new)
+        if self.cfg.periodic:
+            return g_send
+        return probs[..., 0] * g_hold + probs[..., 1] * g_send
+
+    def loss(self, params: dict, log_lambda: jax.Array, mb: Batch, key: jax.Array):
+        """The summed loss of all seven networks on one minibatch, and its diagnostics.
+
+        Each term depends on its own network's parameters only, except lambda * Delta,
+        which reaches both base actors (Gamma_C is frozen inside it)."""
+        cfg, nets = self.cfg, self.nets
+        # Base module: PPO for pi_H0 and pi_L0 on the shared advantage.
+        adv0 = ppo.normalize(mb.adv0)
+        logits0 = nets.base_policy.apply(params["pi_h0"], mb.obs0)
+        logp_h0 = ppo.categorical_log_prob(logits0, mb.beta)
+        loss_h0, clip_h0 = ppo.clipped_surrogate(logp_h0, mb.logp_h0, adv0, cfg.clip_eps)
+        ent_h0 = ppo.categorical_entropy(logits0).mean()
+        mean_u, log_std_u = nets.control_policy.apply(
+            params["pi_l0"], self._control_input(mb.obs0, mb.beta))
+        logp_l0 = ppo.gaussian_log_prob(mb.u_raw, mean_u, log_std_u).sum(-1)
+        send = mb.beta.astype(jnp.float32)  # pi_L0 acts only where beta = 1
+        loss_l0, clip_l0 = ppo.clipped_surrogate(logp_l0, mb.logp_l0, adv0, cfg.clip_eps,
+                                                 mask=send)
+        v0 = self.base_value(params, mb.obs0)
+        loss_v0 = ppo.value_loss(v0, mb.target0, cfg.value_loss)
+
+        # Lyapunov critic and the stability term.
+        frozen = jax.lax.stop_gradient(params["gamma_c"])
+        gamma_next = self.expected_lyapunov(params, frozen, mb.next_obs0, mb.u_applied, key)
+        gamma_now = nets.lyapunov_critic.apply(params["gamma_c"], mb.obs0, mb.beta,
+                                               mb.u_applied)
+        in_now = (mb.constraint >= cfg.rho).astype(jnp.float32)
+        in_next = (jax.lax.stop_gradient(gamma_next) >= cfg.rho).astype(jnp.float32)
+        if cfg.lyapunov_target == "discounted":
+            target = mb.constraint + cfg.lyapunov_discount * (1.0 - mb.terminated) * (
+                jax.lax.stop_gradient(gamma_next))
+        else:
+            target = mb.constraint
+        loss_gamma = lyapunov.lyapunov_loss(gamma_now, target, mb.replay * in_now)
+        delta = lyapunov.stability_delta(
+            gamma_next, jax.lax.stop_gradient(gamma_now), mb.constraint, in_next, in_now,
+            cfg.alpha3, mb.replay)
+        lam = jnp.exp(log_lambda) if cfg.lyapunov else jnp.float32(0.0)
+        loss_stab = jax.lax.stop_gradient(lam) * delta
+
+        # First module: PPO for pi_H1 and pi_L1.
+        adv1 = ppo.normalize(mb.adv1)
+        obs1_full = cascade_first_obs(mb.obs1, mb.beta)
+        logits1 = nets.subcarrier_policy.apply(params["pi_h1"], obs1_full)
+        logp_h1 = ppo.categorical_log_prob(logits1, mb.assign).sum(-1)
+        loss_h1, clip_h1 = ppo.clipped_surrogate(logp_h1, mb.logp_h1, adv1, cfg.clip_eps)
+        ent_h1 = ppo.categorical_entropy(logits1).sum(-1).mean()
+        mean_p, log_std_p = nets.power_policy.apply(
+            params["pi_l1"], self._power_input(obs1_full, mb.assign))
+        logp_l1 = (ppo.gaussian_log_prob(mb.power_level, mean_p, log_std_p)
+                   * self._assigned(mb.assign)).sum(-1)
+        loss_l1, clip_l1 = ppo.clipped_surrogate(logp_l1, mb.logp_l1, adv1, cfg.clip_eps)
+        v1 = self.first_value(params, obs1_full)
+        loss_v1 = ppo.value_loss(v1, mb.target1, cfg.value_loss)
+
+        total = (loss_h0 + loss_l0 + loss_stab + loss_v0 + loss_gamma
+                 + loss_h1 + loss_l1 + loss_v1
+                 - cfg.entropy_coef * (ent_h0 + ent_h1))
+        diag = {
+            "loss_pi_h0": loss_h0, "loss_pi_l0": loss_l0, "loss_v0": loss_v0,
+            "loss_gamma_c": loss_gamma, "delta": jax.lax.stop_gradient(delta),
+            "loss_pi_h1": loss_h1, "loss_pi_l1": loss_l1, "loss_v1": loss_v1,
+            "entropy_h0": ent_h0, "entropy_h1": ent_h1,
+            "clip_frac_h0": clip_h0, "clip_frac_l0": clip_l0,
+            "clip_frac_h1": clip_h1, "clip_frac_l1": clip_l1,
+        }
+        return total, diag
+
+    def update_lambda(self, log_lambda: jax.Array, delta: jax.Array) -> jax.Array:
+        if not self.cfg.lyapunov:
+            return log_lambda
+        return lyapunov.lambda_step(log_lambda, delta, self.cfg.lambda_lr, self.cfg.lambda_max)

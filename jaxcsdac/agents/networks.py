@@ -1,0 +1,121 @@
+"""The seven networks of CSDAC (flax.linen), each a small MLP.
+
+Base module:  pi_H0 (beta | s^0) 2 logits; pi_L0 (u | s^0, beta) Gaussian mean, state-free
+              log-std; V^0 (s^0); the Lyapunov critic Gamma_C(s^0, beta, u) >= 0 (ReLU out).
+First module: pi_H1 (A | s^1) (J, N+1) logits; pi_L1 (P | s^1, A) Gaussian over the (J,)
+              unit power levels (mapped to dBm between floor and cap by the env's
+              ``power_from_unit``); V^1 (s^1). s^1 here includes beta[k] (the cascade).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+    out_scale: float = 1.0
+    out_bias: float = 0.0
+
+    @nn.compact
+    def __call__(self, x):
+        for h in self.hidden:
+            x = nn.tanh(nn.Dense(h, kernel_init=nn.initializers.orthogonal(jnp.sqrt(2.0)))(x))
+        return nn.Dense(
+            self.out,
+            kernel_init=nn.initializers.orthogonal(self.out_scale),
+            bias_init=nn.initializers.constant(self.out_bias),
+        )(x)
+
+
+class GaussianHead(nn.Module):
+    """Mean from an MLP, log-std a free parameter (as in PPO for continuous control)."""
+
+    hidden: Sequence[int]
+    size: int
+    init_mean: float = 0.0
+    init_log_std: float = 0.0
+
+    @nn.compact
+    def __call__(self, x):
+        mean = MLP(self.hidden, self.size, out_scale=0.01, out_bias=self.init_mean)(x)
+        log_std = self.param(
+            "log_std", nn.initializers.constant(self.init_log_std), (self.size,)
+        )
+        return mean, jnp.broadcast_to(log_std, mean.shape)
+
+
+class LyapunovCritic(nn.Module):
+    """Gamma_C(s, beta, u): a ReLU output keeps it >= 0 (the paper's construction)."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs, beta, u):
+        x = jnp.concatenate([obs, jnp.asarray(beta, obs.dtype)[..., None], u], axis=-1)
+        return nn.relu(MLP(self.hidden, 1)(x)[..., 0])
+
+
+class SubcarrierPolicy(nn.Module):
+    """pi_H1: J independent categoricals over N+1 choices (user n, or unassigned)."""
+
+    hidden: Sequence[int]
+    num_subcarriers: int
+    num_users: int
+
+    @nn.compact
+    def __call__(self, obs):
+        j, n = self.num_subcarriers, self.num_users
+        logits = MLP(self.hidden, j * (n + 1), out_scale=0.01)(obs)
+        return logits.reshape(obs.shape[:-1] + (j, n + 1))
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkSizes:
+    """What the agent knows of the env: sizes only (SPEC §2)."""
+
+    base_obs: int
+    control: int
+    first_obs: int  # the env's first-module obs, without beta
+    num_users: int
+    num_subcarriers: int
+
+
+class CSDACNetworks:
+    """Holds the seven flax modules and initializes their parameters as one dict."""
+
+    def __init__(self, sizes: NetworkSizes, hidden: Sequence[int], power_init: float,
+                 u_log_std: float, power_log_std: float):
+        self.sizes = sizes
+        hidden = tuple(hidden)
+        j, n = sizes.num_subcarriers, sizes.num_users
+        self.base_policy = MLP(hidden, 2, out_scale=0.01)  # pi_H0 logits
+        self.control_policy = GaussianHead(hidden, sizes.control, init_log_std=u_log_std)
+        self.base_value = MLP(hidden, 1)
+        self.lyapunov_critic = LyapunovCritic(hidden)
+        self.subcarrier_policy = SubcarrierPolicy(hidden, j, n)
+        self.power_policy = GaussianHead(hidden, j, init_mean=power_init,
+                                         init_log_std=power_log_std)
+        self.first_value = MLP(hidden, 1)
+
+    def init(self, key: jax.Array) -> dict:
+        s = self.sizes
+        j, n = s.num_subcarriers, s.num_users
+        k = jax.random.split(key, 7)
+        o0 = jnp.zeros((s.base_obs,))
+        o1 = jnp.zeros((s.first_obs + 1,))
+        return {
+            "pi_h0": self.base_policy.init(k[0], o0),
+            "pi_l0": self.control_policy.init(k[1], jnp.zeros((s.base_obs + 1,))),
+            "v0": self.base_value.init(k[2], o0),
+            "gamma_c": self.lyapunov_critic.init(k[3], o0, jnp.float32(0), jnp.zeros(s.control)),
+            "pi_h1": self.subcarrier_policy.init(k[4], o1),
+            "pi_l1": self.power_policy.init(k[5], jnp.zeros((s.first_obs + 1 + j * (n + 1),))),
+            "v1": self.first_value.init(k[6], o1),
+        }

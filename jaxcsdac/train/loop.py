@@ -1,0 +1,301 @@
+"""The scanned training loop: ``make_train(config) -> Trainer``; ``Trainer.train(key,
+hparams)`` is pure, one ``lax.scan`` over iterations, ``jit``- and ``vmap``-able over keys
+and over hparams (the reward weights mu1..mu3, a ``Weights`` pytree).
+
+One iteration: a ``scan`` over ``unroll_length`` steps of ``num_envs`` vmapped envs (the
+cascade acts, the env steps), GAE by a reverse scan for both modules, the D^Lambda mask,
+then ``update_epochs`` x ``num_minibatches`` steps of every network and of lambda.
+This is the one place where an env meets the agent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from jaxcsdac.agents import lyapunov, ppo
+from jaxcsdac.agents.csdac import Batch, CSDACAgent
+from jaxcsdac.agents.networks import NetworkSizes
+from jaxcsdac.agents.normalization import RunningStats
+from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights, make_env
+from jaxcsdac.envs.icps import ICPSState, cascade_first_obs
+from jaxcsdac.envs.ofdma import power_from_unit
+from jaxcsdac.train.config import TrainConfig
+
+# Per-episode sums kept for every env; the evaluation reports the same quantities.
+EPISODE_FIELDS = ("control_return", "base_return", "network_return", "episode_length",
+                  "updates", "delivered_updates", "violations", "tx_energy", "bs_energy",
+                  "qos")
+
+
+@struct.dataclass
+class EpisodeTracker:
+    """running: per-env sums (B,) of the episodes in progress; last: the mean of each
+    field over the episodes completed in the latest iteration that completed any."""
+
+    running: dict
+    last: dict
+
+
+@struct.dataclass
+class TrainState:
+    params: dict
+    opt_state: Any
+    log_lambda: jax.Array
+    obs0_stats: RunningStats
+    obs1_stats: RunningStats
+    env_state: ICPSState
+    episodes: EpisodeTracker
+    key: jax.Array
+    iteration: jax.Array
+
+
+def episode_increments(state: ICPSState) -> dict:
+    """What one step adds to each per-episode sum (works batched)."""
+    info = state.info
+    return {
+        "control_return": info.control_reward,
+        "base_return": state.reward_base,
+        "network_return": state.reward_first,
+        "episode_length": jnp.ones_like(info.beta),
+        "updates": info.beta,
+        "delivered_updates": info.delivered,
+        "violations": (info.constraint > 0).astype(jnp.float32),
+        "tx_energy": info.tx_power,
+        "bs_energy": info.total_power,
+        "qos": info.qos.mean(-1),
+    }
+
+
+def episode_summary(sums: dict) -> dict:
+    """Per-episode metrics from sums: totals, and per-step means for power and QoS."""
+    n = jnp.maximum(sums["episode_length"], 1.0)
+    out = {k: sums[k] for k in ("control_return", "base_return", "network_return",
+                                 "episode_length", "updates", "delivered_updates",
+                                 "violations")}
+    out["mean_power_w"] = sums["tx_energy"] / n
+    out["mean_bs_power_w"] = sums["bs_energy"] / n
+    out["qos_ratio"] = sums["qos"] / n
+    return out
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Trainer:
+    cfg: TrainConfig
+    env: ICPSEnv
+    agent: CSDACAgent
+
+    @property
+    def num_iterations(self) -> int:
+        return self.cfg.num_iterations
+
+    def default_hparams(self) -> Weights:
+        return Weights.create(self.cfg.mu1, self.cfg.mu2, self.cfg.mu3)
+
+    # --- helpers ---
+    def _optimizer(self) -> optax.GradientTransformation:
+        cfg = self.cfg
+        chain = lambda: optax.chain(  # noqa: E731
+            optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate))
+        names = ("pi_h0", "pi_l0", "v0", "gamma_c", "pi_h1", "pi_l1", "v1")
+        # One Adam per network, so that each module's gradient clip is its own.
+        return optax.multi_transform({n: chain() for n in names}, {n: n for n in names})
+
+    def _norm0(self, ts: TrainState, x):
+        return ts.obs0_stats.normalize(x, self.cfg.normalize_obs)
+
+    def _norm1(self, ts: TrainState, x):
+        return ts.obs1_stats.normalize(x, self.cfg.normalize_obs)
+
+    def to_env_action(self, dec) -> ICPSAction:
+        return ICPSAction(beta=dec.beta, u=jnp.clip(dec.u_raw, -1.0, 1.0), assign=dec.assign,
+                          power=power_from_unit(dec.power_level, self.env.params))
+
+    # --- init ---
+    def init(self, key: jax.Array, hparams: Weights | None = None) -> TrainState:
+        hparams = self.default_hparams() if hparams is None else hparams
+        hparams = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), hparams)
+        k_params, k_env, key = jax.random.split(key, 3)
+        params = self.agent.init(k_params)
+        env_keys = jax.random.split(k_env, self.cfg.num_envs)
+        env_state = jax.vmap(self.env.reset, in_axes=(0, None))(env_keys, hparams)
+        zeros = {k: jnp.zeros((self.cfg.num_envs,)) for k in EPISODE_FIELDS}
+        last = {k: jnp.float32(0.0) for k in episode_summary(zeros)}
+        return TrainState(
+            params=params,
+            opt_state=self._optimizer().init(params),
+            log_lambda=jnp.log(jnp.float32(self.agent.cfg.lambda_init)),
+            obs0_stats=RunningStats.create(self.env.base_obs_size),
+            obs1_stats=RunningStats.create(self.env.first_obs_size),
+            env_state=env_state,
+            episodes=EpisodeTracker(running=zeros, last=last),
+            key=key,
+            iteration=jnp.int32(0),
+        )
+
+    # --- one iteration ---
+    def _rollout(self, ts: TrainState, key: jax.Array):
+        agent, env, n = self.agent, self.env, self.cfg.num_envs
+        act = jax.vmap(agent.act, in_axes=(None, 0, 0, 0))
+
+        def step(carry, k):
+            env_state, running, done_sums, done_count = carry
+            k_act, _ = jax.random.split(k)
+            o0 = self._norm0(ts, env_state.obs.base)
+            o1 = self._norm1(ts, env_state.obs.first)
+            dec = act(ts.params, o0, o1, jax.random.split(k_act, n))
+            nxt = jax.vmap(env.step)(env_state, self.to_env_action(dec))
+            info = nxt.info
+            next_o0 = self._norm0(ts, info.final_base_obs)
+            v0_next = agent.base_value(ts.params, next_o0)
+            running = jax.tree.map(jnp.add, running, episode_increments(nxt))
+            done_sums = jax.tree.map(lambda s, r: s + r * nxt.done, done_sums, running)
+            done_count = done_count + nxt.done.sum()
+            running = jax.tree.map(lambda r: r * (1.0 - nxt.done), running)
+            out = dict(
+                raw0=env_state.obs.base, raw1=env_state.obs.first, obs0=o0, obs1=o1,
+                next_obs0=next_o0, dec=dec, u_applied=info.u_applied, v0_next=v0_next,
+                r0=nxt.reward_base, r1=nxt.reward_first, terminated=info.terminated,
+                done=nxt.done, constraint=info.constraint, beta=info.beta,
+                delivered=info.delivered, tx_power=info.tx_power,
+                bs_power=info.total_power, qos=info.qos.mean(-1),
+                cap=info.cap_exceeded,
+            )
+            return (nxt, running, done_sums, done_count), out
+
+        zeros = jax.tree.map(jnp.zeros_like, ts.episodes.running)
+        carry = (ts.env_state, ts.episodes.running, zeros, jnp.float32(0.0))
+        carry, traj = jax.lax.scan(step, carry, jax.random.split(key, self.cfg.unroll_length))
+        return carry, traj
+
+    def _make_batch(self, ts: TrainState, env_state: ICPSState, traj: dict, key) -> Batch:
+        cfg, agent = self.cfg, self.agent
+        dec = traj["dec"]
+        r0 = traj["r0"] * cfg.reward_scale_base
+        adv0, target0 = ppo.gae(r0, dec.v0, traj["v0_next"], traj["terminated"],
+                                traj["done"], cfg.gamma, cfg.gae_lambda)
+        if cfg.value_target == "td":
+            target0 = ppo.td_targets(r0, traj["v0_next"], traj["terminated"], cfg.gamma)
+        # The first module's task continues across plant episodes (the network does not
+        # terminate): bootstrap through resets, and from V^1 at the rollout's end with
+        # beta drawn from the base policy.
+        o0 = self._norm0(ts, env_state.obs.base)
+        o1 = self._norm1(ts, env_state.obs.first)
+        last = jax.vmap(agent.act, in_axes=(None, 0, 0, 0))(
+            ts.params, o0, o1, jax.random.split(key, cfg.num_envs))
+        v1_next = jnp.concatenate([dec.v1[1:], last.v1[None]], 0)
+        r1 = traj["r1"] * cfg.reward_scale_first
+        no_end = jnp.zeros_like(r1)
+        adv1, target1 = ppo.gae(r1, dec.v1, v1_next, no_end, no_end, cfg.gamma,
+                                cfg.gae_lambda)
+        if cfg.value_target == "td":
+            target1 = ppo.td_targets(r1, v1_next, no_end, cfg.gamma)
+        in_lambda = (traj["constraint"] >= agent.cfg.rho).astype(jnp.float32)
+        replay = lyapunov.replay_mask(in_lambda, traj["done"])
+        batch = Batch(
+            obs0=traj["obs0"], obs1=traj["obs1"], next_obs0=traj["next_obs0"],
+            beta=dec.beta, u_raw=dec.u_raw, u_applied=traj["u_applied"], assign=dec.assign,
+            power_level=dec.power_level, logp_h0=dec.logp_h0, logp_l0=dec.logp_l0,
+            logp_h1=dec.logp_h1, logp_l1=dec.logp_l1, adv0=adv0, target0=target0,
+            adv1=adv1, target1=target1, constraint=traj["constraint"],
+            terminated=traj["terminated"], replay=replay,
+        )
+        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batch)
+
+    def _update(self, ts: TrainState, batch: Batch, key: jax.Array):
+        cfg, agent, opt = self.cfg, self.agent, self._optimizer()
+        size = cfg.steps_per_iteration
+        grad_fn = jax.value_and_grad(agent.loss, has_aux=True)
+
+        def minibatch(carry, xs):
+            params, opt_state, log_lambda = carry
+            mb, k = xs
+            (_, diag), grads = grad_fn(params, log_lambda, mb, k)
+            updates, opt_state = opt.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+            log_lambda = agent.update_lambda(log_lambda, diag["delta"])
+            return (params, opt_state, log_lambda), diag
+
+        def epoch(carry, k):
+            k_perm, k_mb = jax.random.split(k)
+            perm = jax.random.permutation(k_perm, size)
+            mbs = jax.tree.map(
+                lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]), batch)
+            keys = jax.random.split(k_mb, cfg.num_minibatches)
+            return jax.lax.scan(minibatch, carry, (mbs, keys))
+
+        carry = (ts.params, ts.opt_state, ts.log_lambda)
+        carry, diag = jax.lax.scan(epoch, carry, jax.random.split(key, cfg.update_epochs))
+        return carry, jax.tree.map(jnp.mean, diag)
+
+    def iteration(self, ts: TrainState) -> tuple[TrainState, dict]:
+        key, k_roll, k_boot, k_upd = jax.random.split(ts.key, 4)
+        (env_state, running, done_sums, done_count), traj = self._rollout(ts, k_roll)
+        batch = self._make_batch(ts, env_state, traj, k_boot)
+        (params, opt_state, log_lambda), diag = self._update(ts, batch, k_upd)
+
+        mean_done = episode_summary(
+            jax.tree.map(lambda s: s.sum() / jnp.maximum(done_count, 1.0), done_sums))
+        last = jax.tree.map(lambda new, old: jnp.where(done_count > 0, new, old),
+                            mean_done, ts.episodes.last)
+        stats0, stats1 = ts.obs0_stats, ts.obs1_stats
+        if self.cfg.normalize_obs:
+            stats0, stats1 = stats0.update(traj["raw0"]), stats1.update(traj["raw1"])
+        new = TrainState(
+            params=params, opt_state=opt_state, log_lambda=log_lambda, obs0_stats=stats0,
+            obs1_stats=stats1, env_state=env_state,
+            episodes=EpisodeTracker(running=running, last=last), key=key,
+            iteration=ts.iteration + 1,
+        )
+        beta = traj["beta"]
+        metrics = {
+            "iteration": new.iteration,
+            "env_steps": new.iteration * self.cfg.steps_per_iteration,
+            "episodes": done_count,
+            "return": last["control_return"],
+            "base_return": last["base_return"],
+            "network_return": last["network_return"],
+            "episode_length": last["episode_length"],
+            "updates_per_episode": last["updates"],
+            "delivered_per_episode": last["delivered_updates"],
+            "violations": last["violations"],
+            "episode_power_w": last["mean_power_w"],
+            "power_w": traj["tx_power"].mean(),
+            "bs_power_w": traj["bs_power"].mean(),
+            "update_rate": beta.mean(),
+            "delivery_ratio": traj["delivered"].sum() / jnp.maximum(beta.sum(), 1.0),
+            "qos_ratio": traj["qos"].mean(),
+            "cap_exceeded": traj["cap"].mean(),
+            "constraint": traj["constraint"].mean(),
+            "lambda": jnp.exp(log_lambda) if self.agent.cfg.lyapunov else jnp.float32(0),
+            **diag,
+        }
+        return new, metrics
+
+    # --- the whole run ---
+    def run(self, ts: TrainState, num_iterations: int) -> tuple[TrainState, dict]:
+        """``num_iterations`` iterations as one scan; metrics stacked along axis 0."""
+        return jax.lax.scan(lambda s, _: self.iteration(s), ts, None, length=num_iterations)
+
+    def train(self, key: jax.Array, hparams: Weights | None = None):
+        """The whole training run, pure: (final TrainState, metrics stacked per iteration)."""
+        return self.run(self.init(key, hparams), self.num_iterations)
+
+
+def make_train(config: TrainConfig | dict) -> Trainer:
+    """Builds the trainer; a dict is read as flat ``key=value`` overrides."""
+    cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_flat(config)
+    env = make_env(cfg.env, **cfg.env_kwargs)
+    sizes = NetworkSizes(
+        base_obs=env.base_obs_size, control=env.control_size, first_obs=env.first_obs_size,
+        num_users=env.num_users, num_subcarriers=env.num_subcarriers,
+    )
+    return Trainer(cfg=cfg, env=env, agent=CSDACAgent(sizes, cfg.agent))
+
+
+__all__ = ["Trainer", "TrainState", "cascade_first_obs", "make_train"]
