@@ -37,7 +37,7 @@ class AgentConfig:
     lambda_lr: float = 0.05
     lambda_max: float = 100.0
     periodic: bool = False  # beta = 1 at every step (the time-triggered baseline)
-    power_init: float = 0.5  # initial mean unit power level (0.5: about -8 dBm)
+    power_init: float = 0.6  # initial mean unit power level (0.6: about +2 dBm)
     u_log_std: float = -0.5
     power_log_std: float = -2.0
 

@@ -268,7 +268,7 @@ class ICPSEnv:
         )
         return nxt.replace(
             reward_base=ps.reward - w.mu1 * beta,
-            reward_first=ofdma.network_reward(link, w.mu2, w.mu3),
+            reward_first=ofdma.network_reward(link, w.mu2, w.mu3, params),
             done=done,
             info=info,
         )

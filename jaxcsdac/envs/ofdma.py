@@ -50,6 +50,10 @@ class NetworkConfig:
     amplifier_inefficiency: float = 1.0 / 0.38
     rayleigh_fading: bool = False
     min_power_dbm: float = -60.0  # floor of the log-scale power action
+    # (deviation) weight of a URLLC user's QoS status in R^1; 1 is the paper's equal sum.
+    # With 9 users on 8 sub-carriers an equal sum is indifferent between the actuator and an
+    # eMBB user, and the power term then prefers the eMBB user: C6 is lost.
+    urllc_qos_weight: float = 10.0
 
     def __post_init__(self):
         check_fields(self)
@@ -66,6 +70,7 @@ class NetworkConfig:
                      "max_tx_delay_s", "amplifier_inefficiency"):
             check_range(name, getattr(self, name), 0.0, low_open=True)
         check_range("mobility_step_m", self.mobility_step_m, 0.0)
+        check_range("urllc_qos_weight", self.urllc_qos_weight, 0.0)
         check_range("embb_min_rate_bps", self.embb_min_rate_bps, 0.0)
         check_range("urllc_error_prob", self.urllc_error_prob, 0.0, 0.5,
                     low_open=True, high_open=True)
@@ -110,6 +115,7 @@ class NetworkParams:
     max_distance_m: float
     mobility_step_m: float
     rayleigh_fading: bool
+    urllc_qos_weight: float
 
     @classmethod
     def from_config(cls, cfg: NetworkConfig) -> NetworkParams:
@@ -138,6 +144,7 @@ class NetworkParams:
             max_distance_m=float(cfg.max_distance_m),
             mobility_step_m=float(cfg.mobility_step_m),
             rayleigh_fading=bool(cfg.rayleigh_fading),
+            urllc_qos_weight=float(cfg.urllc_qos_weight),
         )
 
     @property
@@ -278,9 +285,14 @@ def downlink(
     )
 
 
-def network_reward(link: Downlink, mu2: jax.Array, mu3: jax.Array) -> jax.Array:
-    """R^1 (eq. reward_first): -mu2 past the power cap, else -P_total + mu3 sum_n s^N_n."""
-    return jnp.where(link.cap_exceeded > 0, -mu2, -link.total_power + mu3 * link.qos.sum())
+def network_reward(
+    link: Downlink, mu2: jax.Array, mu3: jax.Array, params: NetworkParams
+) -> jax.Array:
+    """R^1 (eq. reward_first): -mu2 past the power cap, else -P_total + mu3 sum_n w_n s^N_n,
+    w_n = urllc_qos_weight for URLLC users and 1 for eMBB users (all 1 in the paper)."""
+    is_urllc = jnp.arange(params.num_users) < params.num_urllc
+    served = jnp.where(is_urllc, params.urllc_qos_weight, 1.0) * link.qos
+    return jnp.where(link.cap_exceeded > 0, -mu2, -link.total_power + mu3 * served.sum())
 
 
 def urllc_delivered(link: Downlink, params: NetworkParams) -> jax.Array:

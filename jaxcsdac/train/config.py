@@ -35,6 +35,7 @@ class TrainConfig:
     learning_rate: float = 3e-4
     max_grad_norm: float = 0.5
     gamma: float = 0.99
+    gamma_first: float = 0.5  # the first module's discount: its actions barely move its future
     gae_lambda: float = 0.95
     value_target: str = "gae"  # "gae": lambda-returns; "td": R + gamma V(s'), the paper's
     normalize_obs: bool = True
@@ -67,7 +68,7 @@ class TrainConfig:
             check_positive_int(name, getattr(self, name))
         for name in ("learning_rate", "max_grad_norm"):
             check_range(name, getattr(self, name), 0.0, low_open=True)
-        for name in ("gamma", "gae_lambda"):
+        for name in ("gamma", "gamma_first", "gae_lambda"):
             check_range(name, getattr(self, name), 0.0, 1.0)
         for name in ("reward_scale_base", "reward_scale_first"):
             check_range(name, getattr(self, name), 0.0, low_open=True)

@@ -191,10 +191,10 @@ class Trainer:
         v1_next = jnp.concatenate([dec.v1[1:], last.v1[None]], 0)
         r1 = traj["r1"] * cfg.reward_scale_first
         no_end = jnp.zeros_like(r1)
-        adv1, target1 = ppo.gae(r1, dec.v1, v1_next, no_end, no_end, cfg.gamma,
+        adv1, target1 = ppo.gae(r1, dec.v1, v1_next, no_end, no_end, cfg.gamma_first,
                                 cfg.gae_lambda)
         if cfg.value_target == "td":
-            target1 = ppo.td_targets(r1, v1_next, no_end, cfg.gamma)
+            target1 = ppo.td_targets(r1, v1_next, no_end, cfg.gamma_first)
         in_lambda = (traj["constraint"] >= agent.cfg.rho).astype(jnp.float32)
         replay = lyapunov.replay_mask(in_lambda, traj["done"])
         batch = Batch(

@@ -97,7 +97,8 @@ def test_termination_resets_the_plant(env, step):
 def test_reward_first_and_info(env, step):
     s = env.reset(jax.random.PRNGKey(0))
     s = step(s, action(env, 1, 0.0, urllc_power=0.5))
-    expected = -(0.1 + 0.5 / 0.38) + env.cfg.mu3 * float(s.info.qos.sum())
+    q = s.info.qos
+    expected = -(0.1 + 0.5 / 0.38) + env.cfg.mu3 * float(10.0 * q[0] + q[1:].sum())
     assert float(s.reward_first) == pytest.approx(expected, rel=1e-5)
     assert float(s.info.tx_power) == pytest.approx(0.5)
 

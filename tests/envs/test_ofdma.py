@@ -108,9 +108,13 @@ def test_power_cap_penalty():
     below = ofdma.downlink(assign, jnp.full((j,), 0.99 * p.max_power_w / j), 1.0, g, p)
     above = ofdma.downlink(assign, jnp.full((j,), 1.01 * p.max_power_w / j), 1.0, g, p)
     assert float(below.cap_exceeded) == 0.0 and float(above.cap_exceeded) == 1.0
-    assert float(ofdma.network_reward(above, mu2, mu3)) == -100.0
-    want = -float(below.total_power) + float(below.qos.sum())
-    assert float(ofdma.network_reward(below, mu2, mu3)) == pytest.approx(want, rel=1e-6)
+    assert float(ofdma.network_reward(above, mu2, mu3, p)) == -100.0
+    q = np.asarray(below.qos)
+    want = -float(below.total_power) + 10.0 * q[0] + q[1:].sum()
+    assert float(ofdma.network_reward(below, mu2, mu3, p)) == pytest.approx(want, rel=1e-6)
+    paper = NetworkParams.from_config(NetworkConfig(urllc_qos_weight=1.0))
+    want = -float(below.total_power) + q.sum()
+    assert float(ofdma.network_reward(below, mu2, mu3, paper)) == pytest.approx(want, rel=1e-6)
 
 
 def test_mobility_stays_in_bounds_and_urllc_fixed():

@@ -1,0 +1,69 @@
+"""Orbax checkpoints of the whole TrainState (params, optimizer, lambda, normalizers, env
+states, keys), so that a resumed run continues bit for bit.
+
+Orbax writes each step into a temporary folder and renames it when complete, so a kill
+during a write never leaves a half-written step among ``all_steps``. A step that fails to
+restore (truncated or corrupted files) is reported and the previous one is tried.
+Nothing here unpickles: arrays go through tensorstore, metadata through JSON.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+from jaxcsdac.config import ConfigError
+
+
+class CheckpointError(ConfigError):
+    """No checkpoint in a run folder could be restored."""
+
+
+class Checkpoints:
+    def __init__(self, directory: str, keep: int = 3):
+        self.directory = os.path.abspath(directory)
+        self.manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
+                                                 enable_async_checkpointing=False),
+        )
+
+    def steps(self) -> list[int]:
+        self.manager.reload()
+        return sorted(self.manager.all_steps())
+
+    def save(self, step: int, state: Any, meta: dict) -> None:
+        self.manager.save(
+            step,
+            args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                    meta=ocp.args.JsonSave(meta)),
+            force=True,
+        )
+        self.manager.wait_until_finished()
+
+    def restore_latest(self, abstract_state: Any) -> tuple[int, Any, dict]:
+        """Restores the newest step that loads; falls back past corrupt ones."""
+        steps = self.steps()
+        if not steps:
+            raise CheckpointError(f"resume: no checkpoint in {self.directory}")
+        target = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
+        for step in reversed(steps):
+            try:
+                out = self.manager.restore(
+                    step,
+                    args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
+                                            meta=ocp.args.JsonRestore()),
+                )
+                return step, out["state"], dict(out["meta"])
+            except Exception as e:  # noqa: BLE001 - any failure means this step is unusable
+                first = str(e).strip().splitlines()[0][:200] if str(e).strip() else repr(e)
+                print(f"warning: checkpoint step {step} in {self.directory} is unreadable "
+                      f"({type(e).__name__}: {first}); trying an older one", file=sys.stderr)
+        raise CheckpointError(f"resume: every checkpoint in {self.directory} is unreadable")
+
+    def close(self) -> None:
+        self.manager.close()
