@@ -36,18 +36,22 @@ def plant_config_class(name: str) -> type:
     raise ConfigError(f"env: unknown env {name!r}; choose one of {', '.join(ENV_NAMES)}")
 
 
-def make_env(name: str, **config: Any) -> ICPSEnv:
-    """Builds the ICPS env ``name`` with flat config overrides; validates before tracing."""
+def env_configs(name: str, **config: Any) -> tuple[ICPSConfig, NetworkConfig, Any]:
+    """Validates flat env overrides into (ICPSConfig, NetworkConfig, plant config)."""
     plant_cls = plant_config_class(name)
     groups = split_overrides(
         config, {"icps": ICPSConfig, "network": NetworkConfig, "plant": plant_cls}, "env config"
     )
     try:
-        icps_cfg = ICPSConfig(**groups["icps"])
-        net_cfg = NetworkConfig(**groups["network"])
-        plant_cfg = plant_cls(**groups["plant"])
+        return (ICPSConfig(**groups["icps"]), NetworkConfig(**groups["network"]),
+                plant_cls(**groups["plant"]))
     except TypeError as e:  # a dataclass rejecting its arguments
         raise ConfigError(str(e)) from None
+
+
+def make_env(name: str, **config: Any) -> ICPSEnv:
+    """Builds the ICPS env ``name`` with flat config overrides; validates before tracing."""
+    icps_cfg, net_cfg, plant_cfg = env_configs(name, **config)
     if name == "cartpole":
         from jaxcsdac.envs.cartpole import CartPole
 
@@ -60,7 +64,7 @@ def make_env(name: str, **config: Any) -> ICPSEnv:
 
 
 __all__ = [
-    "ENV_NAMES", "ICPSAction", "ICPSConfig", "ICPSEnv", "ICPSObs", "ICPSState",
+    "ENV_NAMES", "ICPSAction", "env_configs", "ICPSConfig", "ICPSEnv", "ICPSObs", "ICPSState",
     "NetworkConfig", "StepInfo", "Weights", "cascade_first_obs", "fbl_rate", "make_env",
     "plant_config_class", "shannon_rate",
 ]

@@ -19,7 +19,7 @@ from jaxcsdac.config import (
     field_names,
     split_overrides,
 )
-from jaxcsdac.envs import ENV_NAMES, plant_config_class
+from jaxcsdac.envs import ENV_NAMES, env_configs, plant_config_class
 from jaxcsdac.envs.icps import ICPSConfig
 from jaxcsdac.envs.ofdma import NetworkConfig
 
@@ -33,6 +33,7 @@ class TrainConfig:
     update_epochs: int = 4
     num_minibatches: int = 4
     learning_rate: float = 3e-4
+    anneal_lr: bool = True  # linear decay to 0 over the run (PPO's usual schedule)
     max_grad_norm: float = 0.5
     gamma: float = 0.99
     gamma_first: float = 0.5  # the first module's discount: its actions barely move its future
@@ -88,6 +89,7 @@ class TrainConfig:
                 f"(num_envs * unroll_length = {batch})"
             )
         validate_agent(self.agent)
+        env_configs(self.env, **self.env_kwargs)
 
     @property
     def steps_per_iteration(self) -> int:

@@ -100,8 +100,12 @@ class Trainer:
     # --- helpers ---
     def _optimizer(self) -> optax.GradientTransformation:
         cfg = self.cfg
+        lr = cfg.learning_rate
+        if cfg.anneal_lr:
+            updates = cfg.num_iterations * cfg.update_epochs * cfg.num_minibatches
+            lr = optax.linear_schedule(cfg.learning_rate, 0.0, updates)
         chain = lambda: optax.chain(  # noqa: E731
-            optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate))
+            optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
         names = ("pi_h0", "pi_l0", "v0", "gamma_c", "pi_h1", "pi_l1", "v1")
         # One Adam per network, so that each module's gradient clip is its own.
         return optax.multi_transform({n: chain() for n in names}, {n: n for n in names})

@@ -1,0 +1,162 @@
+"""Test episodes (SPEC §9): N episodes of ``episode_length`` steps, per-episode metrics,
+their mean and std, and the figures. Any policy over the env state can be evaluated the
+same way (the trained CSDAC agent, or a baseline).
+
+CLI: ``python -m jaxcsdac.evaluate run_dir=DIR [episodes=50] [deterministic=true]``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcsdac.config import ConfigError
+from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights
+from jaxcsdac.envs.icps import ICPSState
+from jaxcsdac.train.loop import EPISODE_FIELDS, Trainer, TrainState, episode_increments
+from jaxcsdac.train.loop import episode_summary as _summary
+
+Policy = Callable[[ICPSState, jax.Array], ICPSAction]
+EVAL_METRICS = ("episode_length", "updates", "delivered_updates", "violations",
+                "mean_power_w", "mean_bs_power_w", "control_return", "network_return",
+                "qos_ratio")
+
+
+def agent_policy(trainer: Trainer, ts: TrainState, deterministic: bool = True) -> Policy:
+    """The trained cascade as a policy over one env state."""
+
+    def policy(state: ICPSState, key: jax.Array) -> ICPSAction:
+        o0 = ts.obs0_stats.normalize(state.obs.base, trainer.cfg.normalize_obs)
+        o1 = ts.obs1_stats.normalize(state.obs.first, trainer.cfg.normalize_obs)
+        dec = trainer.agent.act(ts.params, o0, o1, key, deterministic=deterministic)
+        return trainer.to_env_action(dec)
+
+    return policy
+
+
+def run_episodes(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
+                 weights: Weights | None = None):
+    """Runs ``episodes`` episodes in parallel, each until it ends or reaches the episode
+    length. Returns (per-episode metrics {name: (E,)}, per-step trace {name: (E, T, ...)})."""
+    steps = env.episode_length
+
+    def one(k):
+        k_reset, k_run = jax.random.split(k)
+        state = env.reset(k_reset, weights)
+
+        def body(carry, kk):
+            state, alive, sums = carry
+            nxt = env.step(state, policy(state, kk))
+            inc = episode_increments(nxt)
+            sums = jax.tree.map(lambda s, v: s + alive * v, sums, inc)
+            info = nxt.info
+            trace = {"alive": alive, "plant_obs": nxt.info.final_base_obs[: env.plant.obs_size],
+                     "u_applied": info.u_applied, "beta": info.beta,
+                     "delivered": info.delivered, "tx_power": info.tx_power,
+                     "total_power": info.total_power, "constraint": info.constraint,
+                     "qos": info.qos}
+            alive = alive * (1.0 - nxt.done)
+            return (nxt, alive, sums), trace
+
+        sums = {f: jnp.float32(0.0) for f in EPISODE_FIELDS}
+        (_, _, sums), trace = jax.lax.scan(body, (state, jnp.float32(1.0), sums),
+                                           jax.random.split(k_run, steps))
+        return _summary(sums), trace
+
+    return jax.jit(jax.vmap(one))(jax.random.split(key, episodes))
+
+
+def summarize(per_episode: dict, episode_length: int) -> dict:
+    """The eval.json structure: episodes, mean, std, per_episode rows, and the full-length
+    and delivery counts the README reports."""
+    per = {k: np.asarray(v, np.float64) for k, v in per_episode.items() if k in EVAL_METRICS}
+    n = len(per["episode_length"])
+    rows = [{k: float(per[k][i]) for k in EVAL_METRICS} for i in range(n)]
+    full = int((per["episode_length"] >= episode_length).sum())
+    updates = per["updates"]
+    delivered_all = (per["delivered_updates"] >= updates).astype(float)
+    ratio = np.where(updates > 0, per["delivered_updates"] / np.maximum(updates, 1), 1.0)
+    return {
+        "episodes": n,
+        "mean": {k: float(per[k].mean()) for k in EVAL_METRICS},
+        "std": {k: float(per[k].std()) for k in EVAL_METRICS},
+        "full_length_episodes": full,
+        "delivery_ratio": float(per["delivered_updates"].sum() / max(updates.sum(), 1.0)),
+        "episodes_all_delivered": int(delivered_all.sum()),
+        "min_episode_delivery_ratio": float(ratio.min()),
+        "per_episode": rows,
+    }
+
+
+def format_table(summary: dict, title: str = "") -> str:
+    lines = [title] if title else []
+    lines.append(f"{'metric':<20} {'mean':>12} {'std':>12}")
+    for k in EVAL_METRICS:
+        lines.append(f"{k:<20} {summary['mean'][k]:>12.4g} {summary['std'][k]:>12.4g}")
+    lines.append(f"full-length episodes: {summary['full_length_episodes']}/{summary['episodes']}"
+                 f"; updates delivered: {100 * summary['delivery_ratio']:.2f}%")
+    return "\n".join(lines)
+
+
+def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes: int,
+                 seed: int = 12345, deterministic: bool = True, metrics_rows=None) -> dict:
+    """Evaluates a trained state; writes eval.json and figures into run_dir if given."""
+    policy = agent_policy(trainer, ts, deterministic)
+    per, trace = run_episodes(trainer.env, policy, jax.random.PRNGKey(seed), episodes,
+                              trainer.default_hparams())
+    summary = summarize(per, trainer.env.episode_length)
+    summary["deterministic"] = deterministic
+    if run_dir is not None:
+        with open(os.path.join(run_dir, "eval.json"), "w") as f:
+            json.dump(summary, f, indent=1)
+        from jaxcsdac import plots
+
+        figs = os.path.join(run_dir, "figures")
+        os.makedirs(figs, exist_ok=True)
+        trace = jax.tree.map(np.asarray, trace)
+        plots.episode_figures(trace, trainer.env, figs)
+        if metrics_rows:
+            plots.learning_curves(metrics_rows, os.path.join(figs, "learning_curves.png"))
+    return summary
+
+
+def main(argv: list[str]) -> int:
+    from jaxcsdac.cli import parse_overrides
+    from jaxcsdac.train.records import read_metrics
+    from jaxcsdac.train.run import load_run
+
+    args = parse_overrides(argv)
+    unknown = set(args) - {"run_dir", "episodes", "deterministic", "seed"}
+    if unknown:
+        raise ConfigError(f"unknown evaluate key {sorted(unknown)[0]!r}; known: run_dir, "
+                          "episodes, deterministic, seed")
+    if "run_dir" not in args:
+        raise ConfigError("run_dir: required (the folder a training run wrote)")
+    episodes = args.get("episodes", 50)
+    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
+        raise ConfigError(f"episodes: must be an integer >= 1, got {episodes!r}")
+    deterministic = args.get("deterministic", True)
+    if not isinstance(deterministic, bool):
+        raise ConfigError(f"deterministic: expected true or false, got {deterministic!r}")
+    trainer, ts, step = load_run(str(args["run_dir"]))
+    summary = evaluate_run(trainer, ts, str(args["run_dir"]), episodes,
+                           seed=int(args.get("seed", 12345)), deterministic=deterministic,
+                           metrics_rows=read_metrics(str(args["run_dir"])))
+    print(format_table(summary, f"{trainer.cfg.env}: {episodes} test episodes, "
+                                f"checkpoint iteration {step}"))
+    return 0
+
+
+def entry() -> None:
+    from jaxcsdac.cli import run_cli
+
+    raise SystemExit(run_cli(main))
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,74 @@
+"""Figures: learning curves, and the state, input, update and power traces of a test
+episode (in kind with the paper's Figs. 4-12)."""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+STATE_LABELS = {"cartpole": ["x (m)", "x_dot (m/s)", "theta (rad)", "theta_dot (rad/s)"]}
+
+
+def learning_curves(rows: list[dict], path: str, keys=None) -> None:
+    keys = keys or ["return", "updates_per_episode", "power_w", "violations", "lambda",
+                    "delivery_ratio"]
+    keys = [k for k in keys if k in rows[0]]
+    steps = np.array([r["env_steps"] for r in rows], float)
+    fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.8 * len(keys)), sharex=True)
+    for ax, k in zip(np.atleast_1d(axes), keys):
+        ax.plot(steps, [np.nan if r.get(k) is None else r[k] for r in rows])
+        ax.set_ylabel(k, fontsize=8)
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[-1].set_xlabel("environment steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def episode_figures(trace: dict, env, out_dir: str, episode: int = 0) -> None:
+    """trace: per-step arrays (E, T, ...) from ``evaluate.run_episodes``."""
+    alive = trace["alive"][episode] > 0
+    t = np.arange(alive.sum()) * getattr(env.plant, "dt", getattr(env.plant.cfg, "tau", 1.0))
+    obs = trace["plant_obs"][episode][alive]
+    labels = STATE_LABELS.get(env.name, [f"s[{i}]" for i in range(obs.shape[-1])])
+    shown = min(obs.shape[-1], 4 if env.name == "cartpole" else 6)
+    fig, axes = plt.subplots(shown, 1, figsize=(7, 1.6 * shown), sharex=True)
+    for i, ax in enumerate(np.atleast_1d(axes)):
+        ax.plot(t, obs[:, i])
+        ax.set_ylabel(labels[i], fontsize=8)
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[-1].set_xlabel("time (s)")
+    fig.suptitle("state response")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "state_response.png"), dpi=110)
+    plt.close(fig)
+
+    u = trace["u_applied"][episode][alive]
+    beta = trace["beta"][episode][alive]
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 4), sharex=True)
+    a1.step(t, u[:, 0] if u.ndim > 1 else u, where="post")
+    a1.set_ylabel("applied u[0]")
+    a1.grid(alpha=0.3)
+    a2.vlines(t[beta > 0], 0, 1, lw=0.8)
+    a2.set_ylabel("beta (updates)")
+    a2.set_xlabel("time (s)")
+    a2.set_title(f"{int(beta.sum())} updates", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "input_and_updates.png"), dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 3))
+    ax.semilogy(t, np.maximum(trace["tx_power"][episode][alive], 1e-12), label="sum a p")
+    ax.semilogy(t, trace["total_power"][episode][alive], label="P_total (BS)")
+    ax.set_ylabel("downlink power (W)")
+    ax.set_xlabel("time (s)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "downlink_power.png"), dpi=110)
+    plt.close(fig)

@@ -1,0 +1,75 @@
+"""make_train: purity, determinism, chunking, vmap over seeds and weights, no recompiles."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxcsdac.envs import Weights
+from jaxcsdac.train import make_train
+
+TINY = dict(env="cartpole", num_envs=16, unroll_length=16, total_env_steps=16 * 16 * 6,
+            update_epochs=2, num_minibatches=2, hidden=[16, 16])
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return make_train(TINY)
+
+
+@pytest.fixture(scope="module")
+def run(trainer):
+    return jax.jit(trainer.run, static_argnums=1)
+
+
+def assert_trees_equal(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.timeout(600)
+def test_same_seed_identical_and_chunking_does_not_change_numbers(trainer, run):
+    s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    end_a, full_a = run(s0, 6)
+    end_b, full_b = run(s0, 6)
+    assert_trees_equal(full_a, full_b)
+    s, m1 = run(s0, 3)
+    s, m2 = run(s, 3)
+    chunked = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), m1, m2)
+    assert_trees_equal(full_a, chunked)
+    assert_trees_equal(end_a.params, s.params)
+    assert int(s.iteration) == 6 and int(full_a["env_steps"][-1]) == 6 * 256
+    # a different seed gives different numbers
+    _, other = run(jax.jit(trainer.init)(jax.random.PRNGKey(1)), 6)
+    assert not np.array_equal(np.asarray(other["loss_v0"]), np.asarray(full_a["loss_v0"]))
+
+
+@pytest.mark.timeout(600)
+def test_second_chunk_call_does_not_recompile(trainer, run):
+    s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    s, _ = run(s0, 3)
+    before = run._cache_size()
+    s, _ = run(s, 3)
+    s, _ = run(s, 3)
+    assert run._cache_size() == before  # carry types (weak types, shapes) are stable
+
+
+@pytest.mark.timeout(600)
+def test_vmap_over_seeds_and_weights(trainer):
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    hp = Weights.create(jnp.array([0.0, 1.0]), jnp.array([100.0, 100.0]), jnp.ones(2))
+
+    def short(key, hparams):
+        return trainer.run(trainer.init(key, hparams), 2)[1]
+
+    m = jax.jit(jax.vmap(short))(keys, hp)
+    assert m["loss_v0"].shape == (2, 2)
+    assert bool(jnp.isfinite(m["loss_v0"]).all())
+    assert not np.array_equal(np.asarray(m["base_return"][0]), np.asarray(m["base_return"][1]))
+
+
+def test_metrics_have_the_documented_keys(trainer):
+    shapes = jax.eval_shape(lambda k: trainer.run(trainer.init(k), 1)[1], jax.random.PRNGKey(0))
+    for key in ("env_steps", "return", "updates_per_episode", "power_w", "violations",
+                "lambda", "delivery_ratio", "qos_ratio", "delta", "loss_gamma_c"):
+        assert key in shapes
