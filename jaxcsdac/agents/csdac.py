@@ -39,7 +39,7 @@ class AgentConfig:
     periodic: bool = False  # beta = 1 at every step (the time-triggered baseline)
     power_init: float = 0.6  # initial mean unit power level (0.6: about +2 dBm)
     u_log_std: float = -0.5
-    power_log_std: float = -2.0
+    power_log_std: float = -3.0
 
 
 @struct.dataclass

@@ -10,6 +10,7 @@ First module: pi_H1 (A | s^1) (J, N+1) logits; pi_L1 (P | s^1, A) Gaussian over 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -35,16 +36,23 @@ class MLP(nn.Module):
 
 
 class GaussianHead(nn.Module):
-    """Mean from an MLP, log-std a free parameter (as in PPO for continuous control)."""
+    """A Gaussian whose mean is squashed into [low, high] (the action range), log-std a free
+    parameter. Samples are clipped to the range by the env, but the mean stays inside it:
+    an unbounded mean drifts past the bounds and turns the controller bang-bang."""
 
     hidden: Sequence[int]
     size: int
+    low: float = -1.0
+    high: float = 1.0
     init_mean: float = 0.0
     init_log_std: float = 0.0
 
     @nn.compact
     def __call__(self, x):
-        mean = MLP(self.hidden, self.size, out_scale=0.01, out_bias=self.init_mean)(x)
+        frac = (self.init_mean - self.low) / (self.high - self.low)
+        bias = math.log(frac / (1.0 - frac))
+        raw = MLP(self.hidden, self.size, out_scale=0.01, out_bias=bias)(x)
+        mean = self.low + (self.high - self.low) * nn.sigmoid(raw)
         log_std = self.param(
             "log_std", nn.initializers.constant(self.init_log_std), (self.size,)
         )
@@ -100,7 +108,7 @@ class CSDACNetworks:
         self.base_value = MLP(hidden, 1)
         self.lyapunov_critic = LyapunovCritic(hidden)
         self.subcarrier_policy = SubcarrierPolicy(hidden, j, n)
-        self.power_policy = GaussianHead(hidden, j, init_mean=power_init,
+        self.power_policy = GaussianHead(hidden, j, low=0.0, high=1.0, init_mean=power_init,
                                          init_log_std=power_log_std)
         self.first_value = MLP(hidden, 1)
 

@@ -40,7 +40,7 @@ class TrainConfig:
     gae_lambda: float = 0.95
     value_target: str = "gae"  # "gae": lambda-returns; "td": R + gamma V(s'), the paper's
     normalize_obs: bool = True
-    reward_scale_base: float = 1.0
+    reward_scale_base: float = 0.05  # keeps V^0 near O(1): Adam moves it ~lr per step
     reward_scale_first: float = 0.1
     # mu1..mu3: the reward weights, passed to train() as traced hparams (vmappable)
     mu1: float = 0.2
@@ -149,7 +149,7 @@ def validate_agent(cfg: AgentConfig) -> None:
     for name in ("entropy_coef", "alpha3", "rho"):
         check_range(name, getattr(cfg, name), 0.0)
     check_range("lyapunov_discount", cfg.lyapunov_discount, 0.0, 1.0)
-    check_range("power_init", cfg.power_init, 0.0, 1.0)
+    check_range("power_init", cfg.power_init, 0.0, 1.0, low_open=True, high_open=True)
     if cfg.lambda_init > cfg.lambda_max:
         raise ConfigError(f"lambda_init: must be <= lambda_max ({cfg.lambda_max}), "
                           f"got {cfg.lambda_init}")

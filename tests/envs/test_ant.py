@@ -145,30 +145,32 @@ def test_reward_termination_constraint(ant, jitted):
         assert float(out.terminated) == 1.0
 
 
-@pytest.mark.timeout(600)
-def test_vmapped_step_large_batches(ant, jitted):
-    # A jaxlib 0.10 deadlock appeared at batch >= 334 with the CPU Cholesky; the timeout
-    # guards it (we pin jaxlib 0.9.2). The batch is one reset state broadcast (a vmapped reset
-    # would double the compile time) with a different random input per member.
-    reset, _ = jitted
-    state, obs = reset(jax.random.PRNGKey(0))
-    step = jax.jit(jax.vmap(ant.step))
+@pytest.mark.timeout(900)
+def test_fused_env_vmapped_step_large_batches():
+    """jit(vmap(step)) of the ICPS Ant env (plant + trigger + downlink + auto-reset) at the
+    advertised batch sizes. A jaxlib 0.10 deadlock appeared at batch >= 334 in the CPU
+    Cholesky of vmapped mjx.step; the timeout guards it (we pin jaxlib 0.9.2)."""
+    from jaxcsdac.envs import make_env
+
+    env = make_env("ant")
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2048))
+    step = jax.jit(jax.vmap(env.step))
     for batch in (512, 2048):
-        data = jax.tree_util.tree_map(lambda x, b=batch: jnp.broadcast_to(x, (b, *x.shape)), state)
-        u = jax.random.uniform(jax.random.PRNGKey(batch), (batch, 8), minval=-1.0, maxval=1.0)
+        s = jax.tree_util.tree_map(lambda x, b=batch: x[:b], states)
+        actions = jax.vmap(env.random_action)(jax.random.split(jax.random.PRNGKey(batch), batch))
         t0 = time.perf_counter()
-        compiled = step.lower(data, u).compile()
+        compiled = step.lower(s, actions).compile()
         t1 = time.perf_counter()
-        out = jax.block_until_ready(compiled(data, u))
+        out = jax.block_until_ready(compiled(s, actions))
         t2 = time.perf_counter()
         print(f"batch {batch}: compile {t1 - t0:.1f} s, step {t2 - t1:.2f} s")
-        assert out.obs.shape == (batch, 27) and out.obs.dtype == jnp.float32
-        assert out.state.qpos.shape == (batch, ant.mj_model.nq)
-        for x in (out.reward, out.terminated, out.constraint):
+        assert out.obs.base.shape == (batch, env.base_obs_size)
+        assert out.obs.first.shape == (batch, env.first_obs_size)
+        for x in (out.reward_base, out.reward_first, out.done, out.info.constraint):
             assert x.shape == (batch,) and x.dtype == jnp.float32
-        for x in (out.obs, out.reward, out.terminated, out.constraint, out.state.qpos):
             assert bool(jnp.all(jnp.isfinite(x)))
-        assert float(jnp.std(out.reward)) > 0.0  # the members did differ
+        assert bool(jnp.all(jnp.isfinite(out.plant.qpos)))
+        assert float(jnp.std(out.reward_base)) > 0.0  # the members did differ
 
 
 @pytest.mark.timeout(300)

@@ -1,0 +1,117 @@
+"""Run management: resume equals uninterrupted, the CLI's error contract, and a tiny
+training that must learn (well above a random policy)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from jaxcsdac.config import ConfigError
+from jaxcsdac.envs import make_env
+from jaxcsdac.evaluate import run_episodes
+from jaxcsdac.train.run import resolve_config, train_run
+
+TINY = dict(env="cartpole", num_envs=16, unroll_length=16, total_env_steps=16 * 16 * 6,
+            update_epochs=2, num_minibatches=2, hidden=[16, 16], log_every=2,
+            eval_episodes=3, progress=False)
+
+
+def rows(run_dir):
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        out = [json.loads(line) for line in f]
+    for r in out:
+        r.pop("sps"), r.pop("wall_s")
+    return out
+
+
+@pytest.mark.timeout(900)
+def test_interrupted_and_resumed_equals_uninterrupted(tmp_path):
+    full = train_run(resolve_config({**TINY, "run_dir": str(tmp_path / "full")}))
+    part = str(tmp_path / "part")
+    train_run(resolve_config({**TINY, "run_dir": part}), stop_after=2)  # "killed"
+    assert len(rows(part)) == 4
+    with pytest.raises(ConfigError, match="resume=true"):
+        resolve_and_run = resolve_config({**TINY, "run_dir": part})
+        train_run(resolve_and_run)
+    resumed = train_run(resolve_config({**TINY, "run_dir": part, "resume": True}))
+    assert rows(part) == rows(full["run_dir"])
+    for a, b in zip(jax.tree.leaves(full["state"].params),
+                    jax.tree.leaves(resumed["state"].params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert resumed["eval"]["mean"] == full["eval"]["mean"]
+    for name in ("config.yaml", "eval.json", "figures/learning_curves.png",
+                 "figures/state_response.png", "figures/input_and_updates.png",
+                 "figures/downlink_power.png"):
+        assert os.path.exists(os.path.join(part, name)), name
+    assert any(n.startswith("events") for n in os.listdir(os.path.join(part, "tensorboard")))
+    with open(os.path.join(part, "eval.json")) as f:
+        ev = json.load(f)
+    assert ev["episodes"] == 3 and len(ev["per_episode"]) == 3
+    assert set(ev["mean"]) >= {"episode_length", "updates", "delivered_updates", "violations",
+                               "mean_power_w", "control_return", "network_return",
+                               "qos_ratio"}
+
+
+def test_resume_with_changed_config_is_refused(tmp_path):
+    run_dir = tmp_path / "r"
+    run_dir.mkdir()
+    from jaxcsdac.train.run import prepare_run_dir, save_config
+
+    save_config(resolve_config({**TINY, "run_dir": str(run_dir)}), str(run_dir))
+    with pytest.raises(ConfigError, match="mu1"):
+        prepare_run_dir(resolve_config({**TINY, "run_dir": str(run_dir), "resume": True,
+                                        "mu1": 0.7}))
+
+
+def cli(*args, module="jaxcsdac.train", timeout=120):
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [(["env=pendulum"], "env"), (["foo=1"], "foo"), (["mu1=-0.1"], "mu1"),
+     (["num_envs=0"], "num_envs"), (["num_envs=10", "unroll_length=10", "num_minibatches=3"],
+                                    "num_minibatches"),
+     (["mu2=abc"], "mu2"), (["num_envs"], "key=value"), (["mu1=[1,2"], "mu1")],
+)
+def test_cli_bad_override_is_one_line(args, needle):
+    out = cli(*args)
+    assert out.returncode == 2
+    err = out.stderr.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and "Traceback" not in out.stderr
+
+
+def test_cli_unwritable_run_dir(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    out = cli("env=cartpole", f"run_dir={blocker}/sub")
+    assert out.returncode == 2 and "run_dir" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_evaluate_cli_errors(tmp_path):
+    out = cli(f"run_dir={tmp_path}", module="jaxcsdac.evaluate")
+    assert out.returncode == 2 and "config.yaml" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.timeout(900)
+def test_tiny_budget_learns_via_cli(tmp_path):
+    """The CLI trains a small budget; the policy must beat a random one by far."""
+    run_dir = tmp_path / "learn"
+    out = cli("env=cartpole", "total_env_steps=400000", "num_envs=64", "log_every=25",
+              "eval_episodes=20", "progress=false", f"run_dir={run_dir}", timeout=800)
+    assert out.returncode == 0, out.stderr[-2000:]
+    with open(run_dir / "eval.json") as f:
+        trained = json.load(f)["mean"]
+    env = make_env("cartpole")
+    random_per, _ = run_episodes(env, lambda s, k: env.random_action(k),
+                                 jax.random.PRNGKey(0), 20)
+    random_len = float(np.mean(random_per["episode_length"]))
+    assert trained["episode_length"] > 3 * random_len, (trained, random_len)
+    ev = cli(f"run_dir={run_dir}", "episodes=5", module="jaxcsdac.evaluate", timeout=300)
+    assert ev.returncode == 0 and "episode_length" in ev.stdout
