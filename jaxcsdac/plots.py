@@ -20,7 +20,7 @@ def learning_curves(rows: list[dict], path: str, keys=None) -> None:
     keys = [k for k in keys if k in rows[0]]
     steps = np.array([r["env_steps"] for r in rows], float)
     fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.8 * len(keys)), sharex=True)
-    for ax, k in zip(np.atleast_1d(axes), keys):
+    for ax, k in zip(np.atleast_1d(axes), keys, strict=False):
         ax.plot(steps, [np.nan if r.get(k) is None else r[k] for r in rows])
         ax.set_ylabel(k, fontsize=8)
         ax.grid(alpha=0.3)

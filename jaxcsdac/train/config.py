@@ -23,6 +23,7 @@ from jaxcsdac.envs import ENV_NAMES, env_configs, plant_config_class
 from jaxcsdac.envs.icps import ICPSConfig
 from jaxcsdac.envs.ofdma import NetworkConfig
 
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     env: str = "cartpole"

@@ -139,6 +139,7 @@ def train_run(cfg: TrainConfig, progress_fn: Callable[[list[dict]], None] | None
 
     ``stop_after``: stop (as if killed) after that many chunks, for tests of resume.
     """
+    t_start = time.perf_counter()
     run_dir = prepare_run_dir(cfg)
     trainer = make_train(cfg)
     save_config(cfg, run_dir)
@@ -185,6 +186,10 @@ def train_run(cfg: TrainConfig, progress_fn: Callable[[list[dict]], None] | None
     summary = evaluate_run(trainer, ts, run_dir, cfg.eval_episodes,
                            metrics_rows=read_metrics(run_dir))
     ckpt.close()
+    with open(os.path.join(run_dir, "timing.json"), "w") as f:
+        json.dump({"train_run_wall_s": time.perf_counter() - t_start,
+                   "resumed": bool(cfg.resume), "backend": jax.default_backend(),
+                   "devices": jax.device_count()}, f, indent=1)
     return {"run_dir": run_dir, "state": ts, "eval": summary}
 
 

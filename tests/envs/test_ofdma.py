@@ -32,8 +32,8 @@ def test_rates_match_mpmath_at_random_inputs():
     eps = 10 ** rng.uniform(-9, -2, 300)
     got_s = np.asarray(shannon_rate(jnp.asarray(snr, jnp.float32), jnp.asarray(w, jnp.float32)))
     got_f = np.asarray(jax.vmap(fbl_rate)(*(jnp.asarray(a, jnp.float32) for a in (snr, w, c, eps))))
-    want_s = np.array([mp_shannon(*a) for a in zip(snr, w)])
-    want_f = np.array([mp_fbl(*a) for a in zip(snr, w, c, eps)])
+    want_s = np.array([mp_shannon(*a) for a in zip(snr, w, strict=False)])
+    want_f = np.array([mp_fbl(*a) for a in zip(snr, w, c, eps, strict=False)])
     np.testing.assert_allclose(got_s, want_s, rtol=2e-5, atol=1e-2)
     # fbl subtracts two close terms near its zero: compare against the scale of the terms.
     np.testing.assert_allclose(got_f, want_f, rtol=1e-4, atol=1e-5 * w.max())

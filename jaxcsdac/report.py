@@ -1,0 +1,64 @@
+"""Writes a run's results into the README between markers, so that the README's tables
+come from the command shown beside them, never typed by hand.
+
+``python -m jaxcsdac.report README.md NAME RUN_DIR`` replaces the text between
+``<!-- BEGIN results:NAME -->`` and ``<!-- END results:NAME -->``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+
+from jaxcsdac.evaluate import EVAL_METRICS
+
+
+def results_markdown(run_dir: str) -> str:
+    with open(os.path.join(run_dir, "eval.json")) as f:
+        ev = json.load(f)
+    timing = {}
+    if os.path.exists(os.path.join(run_dir, "timing.json")):
+        with open(os.path.join(run_dir, "timing.json")) as f:
+            timing = json.load(f)
+    lines = [f"| metric (per test episode, {ev['episodes']} episodes) | mean | std |",
+             "|---|---|---|"]
+    for k in EVAL_METRICS:
+        lines.append(f"| {k} | {ev['mean'][k]:.4g} | {ev['std'][k]:.4g} |")
+    lines.append("")
+    lines.append(f"Episodes with the pole/torso up for the full length: "
+                 f"**{ev['full_length_episodes']}/{ev['episodes']}**; updates delivered: "
+                 f"**{100 * ev['delivery_ratio']:.2f}%** (every update delivered in "
+                 f"{ev['episodes_all_delivered']}/{ev['episodes']} episodes).")
+    if timing:
+        lines.append(f"Wall time of the whole command (compile, training, evaluation, "
+                     f"figures): **{timing['train_run_wall_s']:.0f} s** on "
+                     f"{os.cpu_count()} CPU cores ({platform.machine()}, "
+                     f"{timing['backend']}, {timing['devices']} device(s)).")
+    return "\n".join(lines)
+
+
+def replace_block(text: str, name: str, body: str) -> str:
+    begin, end = f"<!-- BEGIN results:{name} -->", f"<!-- END results:{name} -->"
+    if begin not in text or end not in text:
+        raise SystemExit(f"error: markers for {name!r} not found")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{begin}\n{body}\n{end}{tail}"
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 3:
+        print("usage: python -m jaxcsdac.report README.md NAME RUN_DIR", file=sys.stderr)
+        return 2
+    readme, name, run_dir = argv
+    with open(readme) as f:
+        text = f.read()
+    with open(readme, "w") as f:
+        f.write(replace_block(text, name, results_markdown(run_dir)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
