@@ -1,0 +1,77 @@
+"""The ICPS env behind Brax's ``Env`` interface, so that Brax's own PPO and SAC can train
+on it as baselines (SPEC §9: unconstrained RL).
+
+Brax's learners emit one flat action in [-1, 1]^D, decoded here into the cascade's action:
+  a[0] > 0                      -> beta = 1
+  a[1 : 1+m]                    -> u
+  a[1+m : 1+m+J(N+1)] (J, N+1)  -> A = argmax per sub-carrier (N: unassigned)
+  a[-J:]                        -> P on the env's log power scale ((a + 1) / 2 in [0, 1])
+The reward is R^0 + first_module_weight * R^1; the observation is the base observation
+followed by the first module's. The inner env does not auto-reset: Brax's training
+wrappers (``EpisodeWrapper``, ``AutoResetWrapper``) do that.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+from jaxcsdac.envs.icps import ICPSAction, ICPSEnv
+from jaxcsdac.envs.ofdma import power_from_unit
+
+
+class BraxICPSEnv(Env):
+    def __init__(self, env: ICPSEnv, first_module_weight: float = 1.0):
+        if env.cfg.auto_reset:
+            env = dataclasses.replace(env, cfg=dataclasses.replace(env.cfg, auto_reset=False))
+        self.icps = env
+        self.first_module_weight = float(first_module_weight)
+
+    @property
+    def observation_size(self) -> int:
+        return self.icps.base_obs_size + self.icps.first_obs_size
+
+    @property
+    def action_size(self) -> int:
+        j, n, m = self.icps.num_subcarriers, self.icps.num_users, self.icps.control_size
+        return 1 + m + j * (n + 1) + j
+
+    @property
+    def backend(self) -> str:
+        return "mjx" if self.icps.name == "ant" else "jax"
+
+    def decode(self, action: jax.Array) -> ICPSAction:
+        """(action_size,) in [-1, 1] -> the cascade's action."""
+        j, n, m = self.icps.num_subcarriers, self.icps.num_users, self.icps.control_size
+        logits = action[1 + m: 1 + m + j * (n + 1)].reshape(j, n + 1)
+        level = (jnp.clip(action[-j:], -1.0, 1.0) + 1.0) / 2.0
+        return ICPSAction(
+            beta=(action[0] > 0).astype(jnp.int32),
+            u=jnp.clip(action[1: 1 + m], -1.0, 1.0),
+            assign=jnp.argmax(logits, -1).astype(jnp.int32),
+            power=power_from_unit(level, self.icps.params),
+        )
+
+    def _obs(self, s) -> jax.Array:
+        return jnp.concatenate([s.obs.base, s.obs.first])
+
+    def _metrics(self, s) -> dict:
+        info = s.info
+        return {"beta": info.beta, "delivered": info.delivered, "tx_power": info.tx_power,
+                "constraint": info.constraint, "reward_base": s.reward_base,
+                "reward_first": s.reward_first}
+
+    def reset(self, rng: jax.Array) -> State:
+        s = self.icps.reset(rng)
+        zero = jnp.float32(0.0)
+        return State(pipeline_state=s, obs=self._obs(s), reward=zero, done=zero,
+                     metrics=self._metrics(s), info={})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        s = self.icps.step(state.pipeline_state, self.decode(action))
+        reward = s.reward_base + self.first_module_weight * s.reward_first
+        return state.replace(pipeline_state=s, obs=self._obs(s), reward=reward, done=s.done,
+                             metrics=self._metrics(s))

@@ -1,0 +1,42 @@
+"""The ICPS env through Brax's Env interface and Brax's own training wrappers."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.wrappers import training
+
+from jaxcsdac.envs import make_env
+from jaxcsdac.envs.brax_adapter import BraxICPSEnv
+
+
+def test_decode_round_trip():
+    env = BraxICPSEnv(make_env("cartpole"))
+    j, n = env.icps.num_subcarriers, env.icps.num_users
+    logits = (-jnp.ones((j, n + 1))).at[jnp.arange(j), jnp.arange(j) % (n + 1)].set(1.0)
+    a = jnp.concatenate([jnp.array([0.5, -0.3]), logits.reshape(-1), jnp.ones(j)])
+    assert a.shape == (env.action_size,)
+    act = env.decode(a)
+    assert int(act.beta) == 1 and float(act.u[0]) == np.float32(-0.3)
+    np.testing.assert_array_equal(act.assign, np.arange(j) % (n + 1))
+    np.testing.assert_allclose(act.power, env.icps.params.max_power_w, rtol=1e-5)
+
+
+def test_brax_training_wrappers_run_and_reset():
+    env = training.wrap(BraxICPSEnv(make_env("cartpole")), episode_length=300)
+    state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), 8))
+    assert state.obs.shape == (8, env.observation_size)
+    step = jax.jit(env.step)
+
+    def body(s, k):
+        a = jax.random.uniform(k, (8, env.action_size), minval=-1, maxval=1)
+        s = step(s, a)
+        return s, s.done
+
+    dones = []
+    for k in jax.random.split(jax.random.PRNGKey(1), 120):
+        state, d = body(state, k)
+        dones.append(np.asarray(d))
+    dones = np.stack(dones)
+    assert dones.any()  # random actions drop the pole; Brax's AutoResetWrapper resets it
+    assert bool(jnp.isfinite(state.reward).all())
+    assert float(jnp.abs(state.pipeline_state.plant).max()) < 10.0
