@@ -26,7 +26,7 @@ class AgentConfig:
 
     hidden: tuple[int, ...] = (64, 64)
     clip_eps: float = 0.2
-    entropy_coef: float = 0.01  # on the discrete policies pi_H0 and pi_H1
+    entropy_coef: float = 0.03  # on the discrete policies pi_H0 and pi_H1
     value_loss: str = "abs"  # "abs" (the paper) or "squared"
     alpha3: float = 0.1
     rho: float = 0.0

@@ -7,4 +7,4 @@ update_epochs: 4
 num_minibatches: 4
 learning_rate: 0.0003
 log_every: 20
-mu1: 0.4
+mu1: 0.3
