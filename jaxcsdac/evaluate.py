@@ -18,8 +18,13 @@ import numpy as np
 from jaxcsdac.config import ConfigError
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights
 from jaxcsdac.envs.icps import ICPSState
-from jaxcsdac.train.loop import EPISODE_FIELDS, Trainer, TrainState, episode_increments
-from jaxcsdac.train.loop import episode_summary as _summary
+from jaxcsdac.train.loop import (
+    EPISODE_FIELDS,
+    Trainer,
+    TrainState,
+    episode_increments,
+    episode_summary,
+)
 
 Policy = Callable[[ICPSState, jax.Array], ICPSAction]
 EVAL_METRICS = ("episode_length", "updates", "delivered_updates", "violations",
@@ -66,7 +71,7 @@ def run_episodes(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
         sums = {f: jnp.float32(0.0) for f in EPISODE_FIELDS}
         (_, _, sums), trace = jax.lax.scan(body, (state, jnp.float32(1.0), sums),
                                            jax.random.split(k_run, steps))
-        return _summary(sums), trace
+        return episode_summary(sums), trace
 
     return jax.jit(jax.vmap(one))(jax.random.split(key, episodes))
 

@@ -14,6 +14,7 @@ import sys
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 from jaxcsdac.config import ConfigError
@@ -21,6 +22,20 @@ from jaxcsdac.config import ConfigError
 
 class CheckpointError(ConfigError):
     """No checkpoint in a run folder could be restored."""
+
+
+def _flat(tree: Any) -> dict[str, Any]:
+    """{path: leaf} of the non-empty leaves (orbax refuses zero-size arrays, which MJX's
+    ``Data`` has, e.g. ``act`` for a model without actuator activations)."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {jax.tree_util.keystr(p): x for p, x in leaves if x.size > 0}
+
+
+def _unflat(flat: dict[str, Any], like: Any) -> Any:
+    paths, treedef = jax.tree_util.tree_flatten_with_path(like)
+    leaves = [flat[jax.tree_util.keystr(p)] if x.size > 0 else jnp.zeros(x.shape, x.dtype)
+              for p, x in paths]
+    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 class Checkpoints:
@@ -39,7 +54,7 @@ class Checkpoints:
     def save(self, step: int, state: Any, meta: dict) -> None:
         self.manager.save(
             step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+            args=ocp.args.Composite(state=ocp.args.StandardSave(_flat(state)),
                                     meta=ocp.args.JsonSave(meta)),
             force=True,
         )
@@ -50,7 +65,7 @@ class Checkpoints:
         steps = self.steps()
         if not steps:
             raise CheckpointError(f"resume: no checkpoint in {self.directory}")
-        target = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
+        target = _flat(jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state))
         for step in reversed(steps):
             try:
                 out = self.manager.restore(
@@ -58,7 +73,7 @@ class Checkpoints:
                     args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
                                             meta=ocp.args.JsonRestore()),
                 )
-                return step, out["state"], dict(out["meta"])
+                return step, _unflat(out["state"], abstract_state), dict(out["meta"])
             except Exception as e:  # noqa: BLE001 - any failure means this step is unusable
                 first = str(e).strip().splitlines()[0][:200] if str(e).strip() else repr(e)
                 print(f"warning: checkpoint step {step} in {self.directory} is unreadable "

@@ -23,7 +23,7 @@ from jaxcsdac.agents.csdac import Batch, CSDACAgent
 from jaxcsdac.agents.networks import NetworkSizes
 from jaxcsdac.agents.normalization import RunningStats
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights, make_env
-from jaxcsdac.envs.icps import ICPSState, cascade_first_obs
+from jaxcsdac.envs.icps import ICPSState
 from jaxcsdac.envs.ofdma import power_from_unit
 from jaxcsdac.train.config import TrainConfig
 
@@ -302,4 +302,4 @@ def make_train(config: TrainConfig | dict) -> Trainer:
     return Trainer(cfg=cfg, env=env, agent=CSDACAgent(sizes, cfg.agent))
 
 
-__all__ = ["Trainer", "TrainState", "cascade_first_obs", "make_train"]
+__all__ = ["Trainer", "TrainState", "make_train"]

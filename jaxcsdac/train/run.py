@@ -17,7 +17,6 @@ import time
 from collections.abc import Callable
 
 import jax
-import numpy as np
 import yaml
 
 from jaxcsdac.config import ConfigError
@@ -215,10 +214,4 @@ def load_run(run_dir: str) -> tuple[Trainer, TrainState, int]:
     return trainer, ts, step
 
 
-def summary_line(summary: dict) -> str:
-    return json.dumps({k: summary[k] for k in ("episodes", "full_length_episodes",
-                                                 "delivery_ratio")} |
-                      {"mean": {k: round(v, 4) for k, v in summary["mean"].items()}})
-
-
-__all__ = ["load_run", "prepare_run_dir", "resolve_config", "train_run", "np"]
+__all__ = ["load_run", "prepare_run_dir", "resolve_config", "train_run"]
