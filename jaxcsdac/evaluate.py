@@ -91,7 +91,9 @@ def summarize(per_episode: dict, episode_length: int) -> dict:
         "mean": {k: float(per[k].mean()) for k in EVAL_METRICS},
         "std": {k: float(per[k].std()) for k in EVAL_METRICS},
         "full_length_episodes": full,
-        "delivery_ratio": float(per["delivered_updates"].sum() / max(updates.sum(), 1.0)),
+        # None when no update was sent: no ratio to report
+        "delivery_ratio": (float(per["delivered_updates"].sum() / updates.sum())
+                           if updates.sum() > 0 else None),
         "episodes_all_delivered": int(delivered_all.sum()),
         "min_episode_delivery_ratio": float(ratio.min()),
         "per_episode": rows,
@@ -103,8 +105,10 @@ def format_table(summary: dict, title: str = "") -> str:
     lines.append(f"{'metric':<20} {'mean':>12} {'std':>12}")
     for k in EVAL_METRICS:
         lines.append(f"{k:<20} {summary['mean'][k]:>12.4g} {summary['std'][k]:>12.4g}")
+    ratio = summary["delivery_ratio"]
+    delivered = "n/a (no update sent)" if ratio is None else f"{100 * ratio:.2f}%"
     lines.append(f"full-length episodes: {summary['full_length_episodes']}/{summary['episodes']}"
-                 f"; updates delivered: {100 * summary['delivery_ratio']:.2f}%")
+                 f"; updates delivered: {delivered}")
     return "\n".join(lines)
 
 

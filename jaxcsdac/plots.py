@@ -30,6 +30,23 @@ def learning_curves(rows: list[dict], path: str, keys=None) -> None:
     plt.close(fig)
 
 
+def compare_curves(runs: dict[str, list[dict]], path: str, keys=None) -> None:
+    """Learning curves of several runs side by side ({label: metrics rows})."""
+    keys = keys or ["return", "violations", "updates_per_episode", "lambda"]
+    fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.9 * len(keys)), sharex=True)
+    for label, rows in runs.items():
+        steps = np.array([r["env_steps"] for r in rows], float)
+        for ax, k in zip(np.atleast_1d(axes), keys, strict=False):
+            ax.plot(steps, [np.nan if r.get(k) is None else r[k] for r in rows], label=label)
+            ax.set_ylabel(k, fontsize=8)
+            ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].legend(fontsize=8)
+    np.atleast_1d(axes)[-1].set_xlabel("environment steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def episode_figures(trace: dict, env, out_dir: str, episode: int = 0) -> None:
     """trace: per-step arrays (E, T, ...) from ``evaluate.run_episodes``."""
     alive = trace["alive"][episode] > 0

@@ -2,7 +2,9 @@
 come from the command shown beside them, never typed by hand.
 
 ``python -m jaxcsdac.report README.md NAME RUN_DIR`` replaces the text between
-``<!-- BEGIN results:NAME -->`` and ``<!-- END results:NAME -->``.
+``<!-- BEGIN results:NAME -->`` and ``<!-- END results:NAME -->``;
+``python -m jaxcsdac.report compare OUT.png LABEL=RUN_DIR ...`` draws their learning curves
+side by side.
 """
 
 from __future__ import annotations
@@ -27,9 +29,11 @@ def results_markdown(run_dir: str) -> str:
     for k in EVAL_METRICS:
         lines.append(f"| {k} | {ev['mean'][k]:.4g} | {ev['std'][k]:.4g} |")
     lines.append("")
+    ratio = ev["delivery_ratio"]
+    delivered = "n/a (no update sent)" if ratio is None else f"{100 * ratio:.2f}%"
     lines.append(f"Episodes with the pole/torso up for the full length: "
                  f"**{ev['full_length_episodes']}/{ev['episodes']}**; updates delivered: "
-                 f"**{100 * ev['delivery_ratio']:.2f}%** (every update delivered in "
+                 f"**{delivered}** (every update delivered in "
                  f"{ev['episodes_all_delivered']}/{ev['episodes']} episodes).")
     if timing:
         lines.append(f"Wall time of the whole command (compile, training, evaluation, "
@@ -49,6 +53,13 @@ def replace_block(text: str, name: str, body: str) -> str:
 
 
 def main(argv: list[str]) -> int:
+    if argv and argv[0] == "compare" and len(argv) >= 3:
+        from jaxcsdac.plots import compare_curves
+        from jaxcsdac.train.records import read_metrics
+
+        runs = dict(a.split("=", 1) for a in argv[2:])
+        compare_curves({k: read_metrics(v) for k, v in runs.items()}, argv[1])
+        return 0
     if len(argv) != 3:
         print("usage: python -m jaxcsdac.report README.md NAME RUN_DIR", file=sys.stderr)
         return 2
