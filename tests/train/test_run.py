@@ -115,3 +115,31 @@ def test_tiny_budget_learns_via_cli(tmp_path):
     assert trained["episode_length"] > 3 * random_len, (trained, random_len)
     ev = cli(f"run_dir={run_dir}", "episodes=5", module="jaxcsdac.evaluate", timeout=300)
     assert ev.returncode == 0 and "episode_length" in ev.stdout
+
+
+@pytest.mark.timeout(900)
+def test_sigkill_mid_run_then_resume_equals_uninterrupted(tmp_path):
+    import signal
+    import time
+
+    args = ["env=cartpole", "num_envs=16", "unroll_length=16", "total_env_steps=51200",
+            "update_epochs=2", "num_minibatches=2", "hidden=[16,16]", "log_every=5",
+            "eval_episodes=2", "progress=false"]
+    full = cli(*args, f"run_dir={tmp_path / 'full'}", timeout=600)
+    assert full.returncode == 0, full.stderr[-2000:]
+    part = tmp_path / "part"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxcsdac.train", *args, f"run_dir={part}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 600
+    while time.time() < deadline:
+        ck = part / "checkpoints"
+        if ck.is_dir() and len([n for n in os.listdir(ck) if n.isdigit()]) >= 2:
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    assert not (part / "eval.json").exists()  # it really died mid-run
+    resumed = cli(*args, f"run_dir={part}", "resume=true", timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert rows(part) == rows(tmp_path / "full")
