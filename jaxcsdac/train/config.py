@@ -55,6 +55,7 @@ class TrainConfig:
     keep_checkpoints: int = 3
     eval_episodes: int = 50
     progress: bool = True
+    inject_nan_at: int = -1  # testing: a NaN enters the base reward at this iteration (-1: off)
     agent: AgentConfig = AgentConfig()
     env_config: tuple[tuple[str, Any], ...] = ()  # flat make_env overrides
 
@@ -64,6 +65,7 @@ class TrainConfig:
             raise ConfigError(f"env: unknown env {self.env!r}; choose one of "
                               f"{', '.join(ENV_NAMES)}")
         check_range("seed", self.seed, 0)
+        check_range("inject_nan_at", self.inject_nan_at, -1)
         for name in ("total_env_steps", "num_envs", "unroll_length", "update_epochs",
                      "num_minibatches", "log_every", "checkpoint_every", "keep_checkpoints",
                      "eval_episodes"):

@@ -240,6 +240,9 @@ class Trainer:
     def iteration(self, ts: TrainState) -> tuple[TrainState, dict]:
         key, k_roll, k_boot, k_upd = jax.random.split(ts.key, 4)
         (env_state, running, done_sums, done_count), traj = self._rollout(ts, k_roll)
+        if self.cfg.inject_nan_at >= 0:  # fault injection, to test the divergence guard
+            bad = ts.iteration == self.cfg.inject_nan_at
+            traj["r0"] = jnp.where(bad, jnp.nan, traj["r0"])
         batch = self._make_batch(ts, env_state, traj, k_boot)
         (params, opt_state, log_lambda), diag = self._update(ts, batch, k_upd)
 
@@ -276,6 +279,7 @@ class Trainer:
             "qos_ratio": traj["qos"].mean(),
             "cap_exceeded": traj["cap"].mean(),
             "constraint": traj["constraint"].mean(),
+            "state_finite": jnp.isfinite(traj["raw0"]).all().astype(jnp.float32),
             "lambda": jnp.exp(log_lambda) if self.agent.cfg.lyapunov else jnp.float32(0),
             **diag,
         }

@@ -27,7 +27,7 @@ from jaxcsdac.train.records import MetricsLog, metrics_rows, read_metrics
 
 # Keys that steer a run but do not change its numbers (free to differ on resume).
 RUN_KEYS = ("run_dir", "resume", "progress", "eval_episodes", "checkpoint_every",
-            "keep_checkpoints")
+            "keep_checkpoints", "inject_nan_at")
 # Quantities whose non-finite value stops a run.
 GUARDED = ("loss_pi_h0", "loss_pi_l0", "loss_v0", "loss_gamma_c", "loss_pi_h1",
            "loss_pi_l1", "loss_v1", "delta", "lambda", "return", "power_w")
@@ -101,6 +101,10 @@ def save_config(cfg: TrainConfig, run_dir: str) -> None:
 
 def check_finite(rows: list[dict]) -> None:
     for row in rows:
+        if row.get("state_finite", 1.0) != 1.0:
+            raise TrainingDiverged(
+                f"training diverged: the physics state is not finite at iteration "
+                f"{row['iteration']}; the last good checkpoint is kept")
         for k in GUARDED:
             v = row.get(k, 0.0)
             if v is None or (isinstance(v, float) and not math.isfinite(v)):

@@ -143,3 +143,22 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(tmp_path):
     resumed = cli(*args, f"run_dir={part}", "resume=true", timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert rows(part) == rows(tmp_path / "full")
+
+
+@pytest.mark.timeout(600)
+def test_nan_stops_the_run_naming_iteration_and_quantity(tmp_path):
+    run_dir = tmp_path / "nan"
+    args = [f"{k}={v}" for k, v in TINY.items() if k != "hidden"] + ["hidden=[16,16]"]
+    out = cli(*args, "inject_nan_at=3", f"run_dir={run_dir}", timeout=500)
+    assert out.returncode == 2, out.stderr[-2000:]
+    err = [line for line in out.stderr.strip().splitlines() if line.startswith("error")]
+    assert len(err) == 1 and "iteration 4" in err[0] and "not finite" in err[0], out.stderr
+    assert "loss" in err[0] or "return" in err[0] or "delta" in err[0]
+    assert "Traceback" not in out.stderr
+    steps = sorted(int(n) for n in os.listdir(run_dir / "checkpoints") if n.isdigit())
+    assert steps == [2]  # the last good checkpoint; the diverged chunk was not saved
+    assert len(rows(run_dir)) == 2
+    # resuming without the fault continues from the good checkpoint to the end
+    ok = cli(*args, f"run_dir={run_dir}", "resume=true", timeout=500)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert len(rows(run_dir)) == 6
