@@ -4,7 +4,7 @@ come from the command shown beside them, never typed by hand.
 ``python -m jaxcsdac.report README.md NAME RUN_DIR`` replaces the text between
 ``<!-- BEGIN results:NAME -->`` and ``<!-- END results:NAME -->``;
 ``python -m jaxcsdac.report compare OUT.png LABEL=RUN_DIR ...`` draws their learning curves
-side by side.
+side by side; ``python -m jaxcsdac.report keys README.md`` writes the table of config keys.
 """
 
 from __future__ import annotations
@@ -43,6 +43,32 @@ def results_markdown(run_dir: str) -> str:
     return "\n".join(lines)
 
 
+def config_keys_markdown(env: str = "cartpole") -> str:
+    """Every ``key=value`` key of the training CLI: where it lives, its type and default."""
+    import dataclasses
+
+    from jaxcsdac.agents.csdac import AgentConfig
+    from jaxcsdac.envs import plant_config_class
+    from jaxcsdac.envs.icps import ICPSConfig
+    from jaxcsdac.envs.ofdma import NetworkConfig
+    from jaxcsdac.train.config import TrainConfig
+
+    groups = [("trainer", TrainConfig), ("agent", AgentConfig), ("env", ICPSConfig),
+              ("downlink", NetworkConfig), ("cartpole", plant_config_class("cartpole")),
+              ("ant", plant_config_class("ant"))]
+    seen: set[str] = set()
+    lines = ["| key | group | type | default |", "|---|---|---|---|"]
+    for group, cls in groups:
+        for f in dataclasses.fields(cls):
+            if f.name in seen or f.name in ("agent", "env_config"):
+                continue
+            seen.add(f.name)
+            kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", f.type)
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            lines.append(f"| `{f.name}` | {group} | {kind} | `{default!r}` |")
+    return "\n".join(lines)
+
+
 def replace_block(text: str, name: str, body: str) -> str:
     begin, end = f"<!-- BEGIN results:{name} -->", f"<!-- END results:{name} -->"
     if begin not in text or end not in text:
@@ -60,8 +86,15 @@ def main(argv: list[str]) -> int:
         runs = dict(a.split("=", 1) for a in argv[2:])
         compare_curves({k: read_metrics(v) for k, v in runs.items()}, argv[1])
         return 0
+    if argv and argv[0] == "keys" and len(argv) == 2:
+        with open(argv[1]) as f:
+            text = f.read()
+        with open(argv[1], "w") as f:
+            f.write(replace_block(text, "config-keys", config_keys_markdown()))
+        return 0
     if len(argv) != 3:
-        print("usage: python -m jaxcsdac.report README.md NAME RUN_DIR", file=sys.stderr)
+        print("usage: python -m jaxcsdac.report README.md NAME RUN_DIR | keys README.md | "
+              "compare OUT.png LABEL=RUN_DIR ...", file=sys.stderr)
         return 2
     readme, name, run_dir = argv
     with open(readme) as f:
