@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcsdac.config import ConfigError
+from jaxcsdac.config import ConfigError, check_positive_int, check_type
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights
 from jaxcsdac.envs.icps import ICPSState
 from jaxcsdac.train.loop import (
@@ -147,14 +147,14 @@ def main(argv: list[str]) -> int:
     if "run_dir" not in args:
         raise ConfigError("run_dir: required (the folder a training run wrote)")
     episodes = args.get("episodes", 50)
-    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
-        raise ConfigError(f"episodes: must be an integer >= 1, got {episodes!r}")
+    check_positive_int("episodes", episodes)
     deterministic = args.get("deterministic", True)
-    if not isinstance(deterministic, bool):
-        raise ConfigError(f"deterministic: expected true or false, got {deterministic!r}")
+    check_type("deterministic", deterministic, bool)
+    seed = args.get("seed", 12345)
+    check_positive_int("seed", seed, minimum=0)
     trainer, ts, step = load_run(str(args["run_dir"]))
     summary = evaluate_run(trainer, ts, str(args["run_dir"]), episodes,
-                           seed=int(args.get("seed", 12345)), deterministic=deterministic,
+                           seed=seed, deterministic=deterministic,
                            metrics_rows=read_metrics(str(args["run_dir"])))
     print(format_table(summary, f"{trainer.cfg.env}: {episodes} test episodes, "
                                 f"checkpoint iteration {step}"))

@@ -97,6 +97,10 @@ def test_evaluate_cli_errors(tmp_path):
     out = cli(f"run_dir={tmp_path}", module="jaxcsdac.evaluate")
     assert out.returncode == 2 and "config.yaml" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+    for bad, key in (("episodes=0", "episodes"), ("seed=abc", "seed"),
+                     ("deterministic=3", "deterministic")):
+        out = cli(f"run_dir={tmp_path}", bad, module="jaxcsdac.evaluate")
+        assert out.returncode == 2 and key in out.stderr and "Traceback" not in out.stderr
 
 
 @pytest.mark.timeout(900)
