@@ -4,6 +4,8 @@ problem and exits non-zero, with no traceback, before anything compiles."""
 
 from __future__ import annotations
 
+import inspect
+import math
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -11,11 +13,59 @@ from typing import Any
 from jaxcsdac.config import ConfigError
 
 
-def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
-    """['a=1', 'b=[1,2]', 'c=x'] -> {'a': 1, 'b': [1, 2], 'c': 'x'} (Hydra's grammar)."""
+def logspace(start: float, stop: float, num: int) -> list[float]:
+    """``num`` values from ``start`` to ``stop``, evenly spaced in log10 (both ends kept)."""
+    if not (start > 0 and stop > 0):
+        raise ValueError(f"logspace needs positive ends, got {start}, {stop}")
+    if num < 1:
+        raise ValueError(f"logspace needs num >= 1, got {num}")
+    if num == 1:
+        return [float(start)]
+    a, b = math.log10(start), math.log10(stop)
+    return [float(10 ** (a + (b - a) * i / (num - 1))) for i in range(num)]
+
+
+def linspace(start: float, stop: float, num: int) -> list[float]:
+    """``num`` evenly spaced values from ``start`` to ``stop`` (both ends kept)."""
+    if num < 1:
+        raise ValueError(f"linspace needs num >= 1, got {num}")
+    if num == 1:
+        return [float(start)]
+    return [float(start + (stop - start) * i / (num - 1)) for i in range(num)]
+
+
+def _parser():
     from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    # Value functions for grid axes, beside Hydra's own (which are sweeps and refused here).
+    for func in (logspace, linspace):
+        parser.functions.register(func.__name__, _typed(func))
+    return parser
+
+
+def _typed(func: Callable) -> Callable:
+    """``func`` with real (not string) annotations, which Hydra's type check needs."""
+    number = inspect.Parameter.POSITIONAL_OR_KEYWORD
+    sig = inspect.Signature([
+        inspect.Parameter("start", number, annotation=float | int),
+        inspect.Parameter("stop", number, annotation=float | int),
+        inspect.Parameter("num", number, annotation=int),
+    ])
+
+    def wrapped(start, stop, num):
+        return func(start, stop, num)
+
+    wrapped.__signature__ = sig
+    return wrapped
+
+
+def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
+    """['a=1', 'b=[1,2]', 'c=x'] -> {'a': 1, 'b': [1, 2], 'c': 'x'} (Hydra's grammar, plus
+    ``logspace(a,b,n)`` and ``linspace(a,b,n)`` list values for grid axes)."""
     from hydra.errors import HydraException
 
+    parser = _parser()
     out: dict[str, Any] = {}
     for arg in argv:
         if arg in ("-h", "--help"):
@@ -23,7 +73,7 @@ def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
         if "=" not in arg:
             raise ConfigError(f"argument {arg!r}: expected key=value")
         try:
-            (ov,) = OverridesParser.create().parse_overrides([arg])
+            (ov,) = parser.parse_overrides([arg])
             value = ov.value()
         except HydraException as e:
             msg = " ".join(str(e).split())
