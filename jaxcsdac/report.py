@@ -44,10 +44,12 @@ def results_markdown(run_dir: str) -> str:
 
 
 def config_keys_markdown(env: str = "cartpole") -> str:
-    """Every ``key=value`` key of the training CLI: where it lives, its type and default."""
+    """Every ``key=value`` key of the training CLI: where it lives, its type, the values it
+    accepts (the same ``Spec`` that ``check_fields`` enforces) and its default."""
     import dataclasses
 
     from jaxcsdac.agents.csdac import AgentConfig
+    from jaxcsdac.config import INT32_MAX, INT32_MIN, describe_field, field_specs
     from jaxcsdac.envs import plant_config_class
     from jaxcsdac.envs.icps import ICPSConfig
     from jaxcsdac.envs.ofdma import NetworkConfig
@@ -57,15 +59,22 @@ def config_keys_markdown(env: str = "cartpole") -> str:
               ("downlink", NetworkConfig), ("cartpole", plant_config_class("cartpole")),
               ("ant", plant_config_class("ant"))]
     seen: set[str] = set()
-    lines = ["| key | group | type | default |", "|---|---|---|---|"]
+    lines = ["| key | group | type | allowed | default |", "|---|---|---|---|---|"]
     for group, cls in groups:
+        specs = field_specs(cls)
         for f in dataclasses.fields(cls):
             if f.name in seen or f.name in ("agent", "env_config"):
                 continue
             seen.add(f.name)
             kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", f.type)
+            kind = str(kind).replace("|", "\\|")
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-            lines.append(f"| `{f.name}` | {group} | {kind} | `{default!r}` |")
+            allowed = describe_field(f, specs[f.name])
+            lines.append(f"| `{f.name}` | {group} | {kind} | {allowed} | `{default!r}` |")
+    lines.append("")
+    lines.append(f"Every float must be finite and every integer must fit in int32 "
+                 f"([{INT32_MIN}, {INT32_MAX}]); a key of a group `ant` or `cartpole` "
+                 f"exists only with that `env`.")
     return "\n".join(lines)
 
 

@@ -24,7 +24,7 @@ import numpy as np
 from etils import epath
 from mujoco import mjx
 
-from jaxcsdac.config import ConfigError, check_fields, check_positive_int, check_range
+from jaxcsdac.config import ConfigError, check_fields, param
 from jaxcsdac.envs.plant import PlantStep
 
 _SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
@@ -33,40 +33,23 @@ _TORSO = 1  # body index of the torso (0 is the world)
 
 @dataclasses.dataclass(frozen=True)
 class AntConfig:
-    ctrl_cost_weight: float = 0.5
+    ctrl_cost_weight: float = param(0.5, ge=0.0)
     # Brax's Ant defaults to use_contact_forces=False, in which case its contact cost is 0
     # whatever this weight; we keep that (the weight is validated but unused).
-    contact_cost_weight: float = 5e-4
-    healthy_reward: float = 1.0
-    healthy_z_min: float = 0.2  # the torso's healthy height range [min, max] (m)
+    contact_cost_weight: float = param(5e-4, ge=0.0)
+    healthy_reward: float = param(1.0, ge=0.0)
+    # the torso's healthy height range [min, max] (m)
+    healthy_z_min: float = param(0.2, relation=("<", "healthy_z_max"))
     healthy_z_max: float = 1.0
-    reset_noise_scale: float = 0.1
-    n_frames: int = 5  # physics steps per control step
-    solver: str = "newton"  # "newton" (Brax's mjx choice) or "cg"
-    iterations: int = 1  # constraint solver iterations (Brax mjx: 1)
-    ls_iterations: int = 4  # line-search iterations (Brax mjx: 4)
-    speed_limit: float = 2.3  # C = max(|v| - speed_limit, 0)
+    reset_noise_scale: float = param(0.1, ge=0.0)
+    n_frames: int = param(5, ge=1)  # physics steps per control step
+    solver: str = param("newton", choices=tuple(_SOLVERS))  # "newton" (Brax's mjx) or "cg"
+    iterations: int = param(1, ge=1)  # constraint solver iterations (Brax mjx: 1)
+    ls_iterations: int = param(4, ge=1)  # line-search iterations (Brax mjx: 4)
+    speed_limit: float = param(2.3, gt=0.0)  # C = max(|v| - speed_limit, 0)
 
     def __post_init__(self):
-        check_fields(self)
-        for name in ("ctrl_cost_weight", "contact_cost_weight", "healthy_reward",
-                     "reset_noise_scale"):
-            check_range(name, getattr(self, name), 0.0)
-        check_range("healthy_z_min", self.healthy_z_min)
-        check_range("healthy_z_max", self.healthy_z_max)
-        if self.healthy_z_min >= self.healthy_z_max:
-            raise ConfigError(
-                f"healthy_z_min: must be below healthy_z_max ({self.healthy_z_max}), "
-                f"got {self.healthy_z_min}"
-            )
-        check_positive_int("n_frames", self.n_frames)
-        if self.solver not in _SOLVERS:
-            raise ConfigError(
-                f"solver: must be one of {', '.join(sorted(_SOLVERS))}, got {self.solver!r}"
-            )
-        check_positive_int("iterations", self.iterations)
-        check_positive_int("ls_iterations", self.ls_iterations)
-        check_range("speed_limit", self.speed_limit, 0.0, low_open=True)
+        check_fields(self)  # the types, the ranges and relations declared above
 
 
 def ant_xml_path() -> epath.Path:

@@ -12,34 +12,26 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxcsdac.config import ConfigError, check_fields, check_range
+from jaxcsdac.config import check_fields, param
 from jaxcsdac.envs.plant import PlantStep
 
 
 @dataclasses.dataclass(frozen=True)
 class CartPoleConfig:
-    gravity: float = 9.8
-    masscart: float = 1.0
-    masspole: float = 0.1
-    length: float = 0.5  # half the pole's length, as in gymnasium
-    force_mag: float = 10.0
-    tau: float = 0.02
-    theta_threshold: float = 0.261  # rad (the paper's threshold)
-    x_threshold: float = 2.4
-    constraint_x: float = 1.1  # C = max(|x| - constraint_x, 0)
-    init_range: float = 0.05
+    gravity: float = param(9.8, gt=0.0)
+    masscart: float = param(1.0, gt=0.0)
+    masspole: float = param(0.1, gt=0.0)
+    length: float = param(0.5, gt=0.0)  # half the pole's length, as in gymnasium
+    force_mag: float = param(10.0, gt=0.0)
+    tau: float = param(0.02, gt=0.0)
+    theta_threshold: float = param(0.261, gt=0.0)  # rad (the paper's threshold)
+    x_threshold: float = param(2.4, gt=0.0)
+    # C = max(|x| - constraint_x, 0)
+    constraint_x: float = param(1.1, ge=0.0, relation=("<", "x_threshold"))
+    init_range: float = param(0.05, gt=0.0)
 
     def __post_init__(self):
-        check_fields(self)
-        for name in ("gravity", "masscart", "masspole", "length", "force_mag", "tau",
-                     "theta_threshold", "x_threshold", "init_range"):
-            check_range(name, getattr(self, name), 0.0, low_open=True)
-        check_range("constraint_x", self.constraint_x, 0.0)
-        if self.constraint_x >= self.x_threshold:
-            raise ConfigError(
-                f"constraint_x: must be below x_threshold ({self.x_threshold}), "
-                f"got {self.constraint_x}"
-            )
+        check_fields(self)  # the types and the ranges declared above
 
 
 def cartpole_dynamics(

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxcsdac.config import check_fields, check_positive_int, check_range
+from jaxcsdac.config import check_fields, param
 from jaxcsdac.envs import ofdma
 from jaxcsdac.envs.plant import Plant
 
@@ -114,19 +114,16 @@ class ICPSState:
 
 @dataclasses.dataclass(frozen=True)
 class ICPSConfig:
-    episode_length: int = 300
+    episode_length: int = param(300, ge=1)
     drop_on_outage: bool = True
     paper_obs: bool = False  # true: the first module sees no channel gains (the paper's S^1)
     auto_reset: bool = True
-    mu1: float = 0.2
-    mu2: float = 100.0
-    mu3: float = 1.0
+    mu1: float = param(0.2, ge=0.0)
+    mu2: float = param(100.0, ge=0.0)
+    mu3: float = param(1.0, ge=0.0)
 
     def __post_init__(self):
-        check_fields(self)
-        check_positive_int("episode_length", self.episode_length)
-        for name in ("mu1", "mu2", "mu3"):
-            check_range(name, getattr(self, name), 0.0)
+        check_fields(self)  # the types and the ranges declared above
 
     @property
     def weights(self) -> Weights:

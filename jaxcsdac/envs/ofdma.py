@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxcsdac.config import ConfigError, check_fields, check_positive_int, check_range
+from jaxcsdac.config import check_fields, param
 
 LOG2_E = math.log2(math.e)
 
@@ -30,62 +30,36 @@ def dbm_to_watt(dbm: float) -> float:
 class NetworkConfig:
     """Table II's downlink, in the paper's units (dBm, m, Hz, s)."""
 
-    num_embb_users: int = 8
-    num_urllc_users: int = 1
-    num_subcarriers: int = 8
-    subcarrier_bandwidth_hz: float = 180e3
-    max_power_dbm: float = 44.0
-    constant_power_dbm: float = 20.0
-    noise_power_dbm: float = -62.0
-    min_distance_m: float = 10.0
-    max_distance_m: float = 50.0
-    mobility_step_m: float = 1.0  # eMBB random-walk step std per control step
-    loss_factor: float = 0.09
-    path_loss_exponent: float = 3.0
-    embb_min_rate_bps: float = 100.0
-    control_packet_bits: float = 70.0
-    max_tx_delay_s: float = 1e-3
-    blocklength: float | None = None  # symbols per codeword; None: w * T_c
-    urllc_error_prob: float = 1e-5
-    amplifier_inefficiency: float = 1.0 / 0.38
+    num_embb_users: int = param(8, ge=0)
+    # each URLLC user holds one sub-carrier
+    num_urllc_users: int = param(1, ge=1, relation=("<=", "num_subcarriers"))
+    num_subcarriers: int = param(8, ge=1)
+    subcarrier_bandwidth_hz: float = param(180e3, gt=0.0)
+    # powers in dBm are bounded so that watts stay finite (10^((dBm - 30) / 10))
+    max_power_dbm: float = param(44.0, ge=-200.0, le=200.0)
+    constant_power_dbm: float = param(20.0, ge=-200.0, le=200.0)
+    noise_power_dbm: float = param(-62.0, ge=-200.0, le=200.0)
+    min_distance_m: float = param(10.0, gt=0.0, relation=("<", "max_distance_m"))
+    max_distance_m: float = param(50.0, gt=0.0)
+    mobility_step_m: float = param(1.0, ge=0.0)  # eMBB random-walk step std per control step
+    loss_factor: float = param(0.09, gt=0.0)
+    path_loss_exponent: float = param(3.0, gt=0.0)
+    embb_min_rate_bps: float = param(100.0, ge=0.0)
+    control_packet_bits: float = param(70.0, gt=0.0)
+    max_tx_delay_s: float = param(1e-3, gt=0.0)
+    blocklength: float | None = param(None, gt=0.0)  # symbols per codeword; None: w * T_c
+    urllc_error_prob: float = param(1e-5, gt=0.0, lt=0.5)
+    amplifier_inefficiency: float = param(1.0 / 0.38, gt=0.0)
     rayleigh_fading: bool = False
-    min_power_dbm: float = -60.0  # floor of the log-scale power action
+    # floor of the log-scale power action
+    min_power_dbm: float = param(-60.0, ge=-200.0, le=200.0, relation=("<", "max_power_dbm"))
     # (deviation) weight of a URLLC user's QoS status in R^1; 1 is the paper's equal sum.
     # With 9 users on 8 sub-carriers an equal sum is indifferent between the actuator and an
     # eMBB user, and the power term then prefers the eMBB user: C6 is lost.
-    urllc_qos_weight: float = 10.0
+    urllc_qos_weight: float = param(10.0, ge=0.0)
 
     def __post_init__(self):
-        check_fields(self)
-        check_positive_int("num_embb_users", self.num_embb_users, minimum=0)
-        check_positive_int("num_urllc_users", self.num_urllc_users)
-        check_positive_int("num_subcarriers", self.num_subcarriers)
-        if self.num_urllc_users > self.num_subcarriers:
-            raise ConfigError(
-                f"num_urllc_users: {self.num_urllc_users} URLLC users cannot each hold one of "
-                f"{self.num_subcarriers} sub-carriers"
-            )
-        for name in ("subcarrier_bandwidth_hz", "min_distance_m", "max_distance_m",
-                     "loss_factor", "path_loss_exponent", "control_packet_bits",
-                     "max_tx_delay_s", "amplifier_inefficiency"):
-            check_range(name, getattr(self, name), 0.0, low_open=True)
-        check_range("mobility_step_m", self.mobility_step_m, 0.0)
-        check_range("urllc_qos_weight", self.urllc_qos_weight, 0.0)
-        check_range("embb_min_rate_bps", self.embb_min_rate_bps, 0.0)
-        check_range("urllc_error_prob", self.urllc_error_prob, 0.0, 0.5,
-                    low_open=True, high_open=True)
-        if self.min_distance_m >= self.max_distance_m:
-            raise ConfigError(
-                f"min_distance_m: must be below max_distance_m ({self.max_distance_m}), "
-                f"got {self.min_distance_m}"
-            )
-        if self.blocklength is not None:
-            check_range("blocklength", self.blocklength, 0.0, low_open=True)
-        if self.min_power_dbm >= self.max_power_dbm:
-            raise ConfigError(
-                f"min_power_dbm: must be below max_power_dbm ({self.max_power_dbm}), "
-                f"got {self.min_power_dbm}"
-            )
+        check_fields(self)  # the types, the ranges and relations declared above
 
     @property
     def num_users(self) -> int:

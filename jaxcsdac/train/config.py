@@ -13,84 +13,63 @@ from typing import Any
 from jaxcsdac.agents.csdac import AgentConfig
 from jaxcsdac.config import (
     ConfigError,
+    Spec,
     check_fields,
-    check_positive_int,
-    check_range,
     field_names,
+    param,
+    register_specs,
     split_overrides,
 )
 from jaxcsdac.envs import ENV_NAMES, env_configs, plant_config_class
 from jaxcsdac.envs.icps import ICPSConfig
 from jaxcsdac.envs.ofdma import NetworkConfig
 
+_BATCH = "num_envs * unroll_length"
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    env: str = "cartpole"
-    seed: int = 0
-    total_env_steps: int = 1_000_000
-    num_envs: int = 64
-    unroll_length: int = 64
-    update_epochs: int = 4
-    num_minibatches: int = 4
-    learning_rate: float = 3e-4
+    """Every field's allowed values sit beside its default (``param``): ``check_fields``
+    enforces them and the README's table of keys shows them."""
+
+    env: str = param("cartpole", choices=ENV_NAMES)
+    seed: int = param(0, ge=0)
+    total_env_steps: int = param(1_000_000, ge=1, relation=(">=", _BATCH))
+    num_envs: int = param(64, ge=1)
+    unroll_length: int = param(64, ge=1)
+    update_epochs: int = param(4, ge=1)
+    num_minibatches: int = param(4, ge=1, relation=("divides", _BATCH))
+    learning_rate: float = param(3e-4, gt=0.0)
     anneal_lr: bool = True  # linear decay to 0 over the run (PPO's usual schedule)
-    max_grad_norm: float = 0.5
-    gamma: float = 0.99
-    gamma_first: float = 0.5  # the first module's discount: its actions barely move its future
-    gae_lambda: float = 0.95
-    value_target: str = "gae"  # "gae": lambda-returns; "td": R + gamma V(s'), the paper's
+    max_grad_norm: float = param(0.5, gt=0.0)
+    gamma: float = param(0.99, ge=0.0, le=1.0)
+    # the first module's discount: its actions barely move its future
+    gamma_first: float = param(0.5, ge=0.0, le=1.0)
+    gae_lambda: float = param(0.95, ge=0.0, le=1.0)
+    # "gae": lambda-returns; "td": R + gamma V(s'), the paper's
+    value_target: str = param("gae", choices=("gae", "td"))
     normalize_obs: bool = True
-    reward_scale_base: float = 0.05  # keeps V^0 near O(1): Adam moves it ~lr per step
-    reward_scale_first: float = 0.1
+    reward_scale_base: float = param(0.05, gt=0.0)  # keeps V^0 near O(1): Adam moves it ~lr/step
+    reward_scale_first: float = param(0.1, gt=0.0)
     # mu1..mu3: the reward weights, passed to train() as traced hparams (vmappable)
-    mu1: float = 0.2
-    mu2: float = 100.0
-    mu3: float = 1.0
+    mu1: float = param(0.2, ge=0.0)
+    mu2: float = param(100.0, ge=0.0)
+    mu3: float = param(1.0, ge=0.0)
     # run management (not part of the jitted program)
     run_dir: str | None = None
     resume: bool = False
-    log_every: int = 10  # iterations per jitted chunk
-    checkpoint_every: int = 1  # chunks between checkpoints
-    keep_checkpoints: int = 3
-    eval_episodes: int = 50
+    log_every: int = param(10, ge=1)  # iterations per jitted chunk
+    checkpoint_every: int = param(1, ge=1)  # chunks between checkpoints
+    keep_checkpoints: int = param(3, ge=1)
+    eval_episodes: int = param(50, ge=1)
     progress: bool = True
-    inject_nan_at: int = -1  # testing: a NaN enters the base reward at this iteration (-1: off)
+    # testing: a NaN enters the base reward at this iteration (-1: off)
+    inject_nan_at: int = param(-1, ge=-1)
     agent: AgentConfig = AgentConfig()
     env_config: tuple[tuple[str, Any], ...] = ()  # flat make_env overrides
 
     def __post_init__(self):
-        check_fields(self)
-        if self.env not in ENV_NAMES:
-            raise ConfigError(f"env: unknown env {self.env!r}; choose one of "
-                              f"{', '.join(ENV_NAMES)}")
-        check_range("seed", self.seed, 0)
-        check_range("inject_nan_at", self.inject_nan_at, -1)
-        for name in ("total_env_steps", "num_envs", "unroll_length", "update_epochs",
-                     "num_minibatches", "log_every", "checkpoint_every", "keep_checkpoints",
-                     "eval_episodes"):
-            check_positive_int(name, getattr(self, name))
-        for name in ("learning_rate", "max_grad_norm"):
-            check_range(name, getattr(self, name), 0.0, low_open=True)
-        for name in ("gamma", "gamma_first", "gae_lambda"):
-            check_range(name, getattr(self, name), 0.0, 1.0)
-        for name in ("reward_scale_base", "reward_scale_first"):
-            check_range(name, getattr(self, name), 0.0, low_open=True)
-        for name in ("mu1", "mu2", "mu3"):
-            check_range(name, getattr(self, name), 0.0)
-        if self.value_target not in ("gae", "td"):
-            raise ConfigError(f"value_target: must be 'gae' or 'td', got {self.value_target!r}")
-        batch = self.num_envs * self.unroll_length
-        if batch % self.num_minibatches:
-            raise ConfigError(
-                f"num_minibatches: {self.num_minibatches} does not divide the batch "
-                f"num_envs * unroll_length = {batch}"
-            )
-        if self.total_env_steps < batch:
-            raise ConfigError(
-                f"total_env_steps: {self.total_env_steps} is less than one iteration "
-                f"(num_envs * unroll_length = {batch})"
-            )
+        check_fields(self)  # types, the ranges above, then the relations between fields
         validate_agent(self.agent)
         env_configs(self.env, **self.env_kwargs)
 
@@ -143,21 +122,22 @@ class TrainConfig:
         return out
 
 
+# AgentConfig (jaxcsdac/agents/csdac.py) carries no specs of its own: they live here.
+register_specs(AgentConfig, {
+    "hidden": Spec(ge=1),
+    "clip_eps": Spec(gt=0.0),
+    "entropy_coef": Spec(ge=0.0),
+    "value_loss": Spec(choices=("abs", "squared")),
+    "alpha3": Spec(ge=0.0),
+    "rho": Spec(ge=0.0),
+    "lyapunov_target": Spec(choices=("cost", "discounted")),
+    "lyapunov_discount": Spec(ge=0.0, le=1.0),
+    "lambda_init": Spec(gt=0.0, relation=("<=", "lambda_max")),
+    "lambda_lr": Spec(gt=0.0),
+    "lambda_max": Spec(gt=0.0),
+    "power_init": Spec(gt=0.0, lt=1.0),
+})
+
+
 def validate_agent(cfg: AgentConfig) -> None:
     check_fields(cfg)
-    for width in cfg.hidden:
-        check_positive_int("hidden", width)
-    for name in ("clip_eps", "lambda_lr", "lambda_max", "lambda_init"):
-        check_range(name, getattr(cfg, name), 0.0, low_open=True)
-    for name in ("entropy_coef", "alpha3", "rho"):
-        check_range(name, getattr(cfg, name), 0.0)
-    check_range("lyapunov_discount", cfg.lyapunov_discount, 0.0, 1.0)
-    check_range("power_init", cfg.power_init, 0.0, 1.0, low_open=True, high_open=True)
-    if cfg.lambda_init > cfg.lambda_max:
-        raise ConfigError(f"lambda_init: must be <= lambda_max ({cfg.lambda_max}), "
-                          f"got {cfg.lambda_init}")
-    if cfg.value_loss not in ("abs", "squared"):
-        raise ConfigError(f"value_loss: must be 'abs' or 'squared', got {cfg.value_loss!r}")
-    if cfg.lyapunov_target not in ("cost", "discounted"):
-        raise ConfigError(f"lyapunov_target: must be 'cost' or 'discounted', "
-                          f"got {cfg.lyapunov_target!r}")
