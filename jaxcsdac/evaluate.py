@@ -30,6 +30,7 @@ Policy = Callable[[ICPSState, jax.Array], ICPSAction]
 EVAL_METRICS = ("episode_length", "updates", "delivered_updates", "violations",
                 "mean_power_w", "mean_bs_power_w", "control_return", "network_return",
                 "qos_ratio")
+EVAL_SEED = 12345  # the test episodes' key, the same for every run and grid point
 
 
 def agent_policy(trainer: Trainer, ts: TrainState, deterministic: bool = True) -> Policy:
@@ -48,6 +49,12 @@ def run_episodes(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
                  weights: Weights | None = None):
     """Runs ``episodes`` episodes in parallel, each until it ends or reaches the episode
     length. Returns (per-episode metrics {name: (E,)}, per-step trace {name: (E, T, ...)})."""
+    return jax.jit(lambda k: episode_rollouts(env, policy, k, episodes, weights))(key)
+
+
+def episode_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
+                     weights: Weights | None = None):
+    """The pure (traceable, vmappable) body of ``run_episodes``."""
     steps = env.episode_length
 
     def one(k):
@@ -73,7 +80,7 @@ def run_episodes(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
                                            jax.random.split(k_run, steps))
         return episode_summary(sums), trace
 
-    return jax.jit(jax.vmap(one))(jax.random.split(key, episodes))
+    return jax.vmap(one)(jax.random.split(key, episodes))
 
 
 def summarize(per_episode: dict, episode_length: int) -> dict:
@@ -113,7 +120,7 @@ def format_table(summary: dict, title: str = "") -> str:
 
 
 def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes: int,
-                 seed: int = 12345, deterministic: bool = True, metrics_rows=None) -> dict:
+                 seed: int = EVAL_SEED, deterministic: bool = True, metrics_rows=None) -> dict:
     """Evaluates a trained state; writes eval.json and figures into run_dir if given."""
     policy = agent_policy(trainer, ts, deterministic)
     per, trace = run_episodes(trainer.env, policy, jax.random.PRNGKey(seed), episodes,
@@ -150,7 +157,7 @@ def main(argv: list[str]) -> int:
     check_positive_int("episodes", episodes)
     deterministic = args.get("deterministic", True)
     check_type("deterministic", deterministic, bool)
-    seed = args.get("seed", 12345)
+    seed = args.get("seed", EVAL_SEED)
     check_positive_int("seed", seed, minimum=0)
     trainer, ts, step = load_run(str(args["run_dir"]))
     summary = evaluate_run(trainer, ts, str(args["run_dir"]), episodes,

@@ -89,3 +89,38 @@ def episode_figures(trace: dict, env, out_dir: str, episode: int = 0) -> None:
     fig.tight_layout()
     fig.savefig(os.path.join(out_dir, "downlink_power.png"), dpi=110)
     plt.close(fig)
+
+
+def pareto_front(grid_rows: list[dict], front: list[dict], path: str) -> None:
+    """Updates per episode against mean radiated power for every grid point (error bars:
+    std over seeds; colour: the weight that varies most, log scale), the Pareto front
+    joined, failed points hollow."""
+    if not grid_rows:
+        return
+    varying = [k for k in ("mu1", "mu2", "mu3") if len({r[k] for r in grid_rows}) > 1]
+    colour_key = varying[0] if varying else "mu1"
+    c = np.array([max(r[colour_key], 1e-12) for r in grid_rows])
+    x = np.array([r["updates_mean"] for r in grid_rows])
+    y = np.array([r["mean_power_w_mean"] for r in grid_rows])
+    ok = np.array([r["failed_episodes"] == 0 and r["diverged_seeds"] == 0 for r in grid_rows])
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    ax.errorbar(x, y, xerr=[r["updates_std"] for r in grid_rows],
+                yerr=[r["mean_power_w_std"] for r in grid_rows], fmt="none", ecolor="0.7",
+                lw=0.8, zorder=1)
+    norm = matplotlib.colors.LogNorm(vmin=c.min(), vmax=max(c.max(), c.min() * 1.0001))
+    sc = ax.scatter(x[ok], y[ok], c=c[ok], cmap="viridis", norm=norm, zorder=2,
+                    label="no failed episode")
+    if (~ok).any():
+        ax.scatter(x[~ok], y[~ok], facecolors="none", edgecolors="tab:red", zorder=2,
+                   label="failed episodes")
+    if front:
+        ax.plot([r["updates_mean"] for r in front], [r["mean_power_w_mean"] for r in front],
+                "k--", lw=1, zorder=3, label="Pareto front")
+    fig.colorbar(sc, ax=ax, label=colour_key)
+    ax.set_xlabel("actuator updates per episode")
+    ax.set_ylabel("mean radiated downlink power (W)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

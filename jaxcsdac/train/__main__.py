@@ -1,4 +1,8 @@
-"""``python -m jaxcsdac.train env=cartpole [key=value ...]``: train CSDAC into a run folder."""
+"""``python -m jaxcsdac.train env=cartpole [key=value ...]``: train CSDAC into a run folder.
+
+Any ``grid.*`` key (``grid.mu1=logspace(0.01,100,25) grid.seeds=5 ...``) trains the grid of
+reward weights x seeds instead, as one vmapped program (``jaxcsdac.train.grid``).
+"""
 
 from __future__ import annotations
 
@@ -8,15 +12,41 @@ from jaxcsdac.cli import parse_overrides, run_cli
 
 
 def main(argv: list[str]) -> int:
+    from jaxcsdac.train.grid import split_grid_overrides
+
+    overrides, grid = split_grid_overrides(parse_overrides(argv))
+    if grid is not None:
+        return grid_main(overrides, grid)
     from jaxcsdac.evaluate import format_table
     from jaxcsdac.train.run import resolve_config, train_run
 
-    cfg = resolve_config(parse_overrides(argv))
+    cfg = resolve_config(overrides)
     print(f"training {cfg.env}: {cfg.num_iterations} iterations x {cfg.num_envs} envs x "
           f"{cfg.unroll_length} steps", file=sys.stderr)
     out = train_run(cfg)
     print(format_table(out["eval"], f"{cfg.env}: {out['eval']['episodes']} test episodes "
                                     f"({out['run_dir']})"))
+    return 0
+
+
+def grid_main(overrides: dict, grid_flat: dict) -> int:
+    from jaxcsdac.train.grid import (
+        GridConfig,
+        format_grid_table,
+        grid_points,
+        grid_run,
+        request_host_devices,
+    )
+    from jaxcsdac.train.run import resolve_config
+
+    grid = GridConfig.from_flat(grid_flat)
+    request_host_devices(grid.devices)  # before JAX starts its CPU backend
+    cfg = resolve_config(overrides)
+    n = len(grid_points(cfg, grid))
+    print(f"training a {cfg.env} grid of {n} points: {cfg.num_iterations} iterations x "
+          f"{cfg.num_envs} envs x {cfg.unroll_length} steps each", file=sys.stderr)
+    out = grid_run(cfg, grid)
+    print(format_grid_table(out["grid"], out["pareto"], out["run_dir"]))
     return 0
 
 
