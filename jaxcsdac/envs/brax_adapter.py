@@ -8,7 +8,11 @@ Brax's learners emit one flat action in [-1, 1]^D, decoded here into the cascade
   a[-J:]                        -> P on the env's log power scale ((a + 1) / 2 in [0, 1])
 The reward is R^0 + first_module_weight * R^1; the observation is the base observation
 followed by the first module's. The inner env does not auto-reset: Brax's training
-wrappers (``EpisodeWrapper``, ``AutoResetWrapper``) do that.
+wrappers (``EpisodeWrapper``, ``AutoResetWrapper``) do that. ``done`` is the plant's
+termination only: truncation belongs to Brax's ``EpisodeWrapper``, which marks a step
+``truncation = 1 - done`` when it reaches its episode length; reporting the ICPS env's own
+truncation as done there would make that 0, and Brax's learners would treat every
+time-limit step as terminal (no bootstrap).
 """
 
 from __future__ import annotations
@@ -73,5 +77,7 @@ class BraxICPSEnv(Env):
     def step(self, state: State, action: jax.Array) -> State:
         s = self.icps.step(state.pipeline_state, self.decode(action))
         reward = s.reward_base + self.first_module_weight * s.reward_first
-        return state.replace(pipeline_state=s, obs=self._obs(s), reward=reward, done=s.done,
-                             metrics=self._metrics(s))
+        # Keep the keys wrappers added (Brax's EvalWrapper adds 'reward'): a scan carry.
+        metrics = {**state.metrics, **self._metrics(s)}
+        return state.replace(pipeline_state=s, obs=self._obs(s), reward=reward,
+                             done=s.info.terminated, metrics=metrics)
