@@ -12,26 +12,49 @@ from typing import Any
 
 from jaxcsdac.config import ConfigError
 
+MAX_POINTS = 10_000  # the most values one logspace/linspace may give
+MAX_DEPTH = 32  # the deepest nesting of brackets an argument may have
+
+
+def _check_space(name: str, start: float, stop: float, num: int) -> None:
+    if not (math.isfinite(start) and math.isfinite(stop)):
+        raise ValueError(f"{name} needs finite ends, got {start}, {stop}")
+    if not 1 <= num <= MAX_POINTS:
+        raise ValueError(f"{name} needs 1 <= num <= {MAX_POINTS}, got {num}")
+
 
 def logspace(start: float, stop: float, num: int) -> list[float]:
     """``num`` values from ``start`` to ``stop``, evenly spaced in log10 (both ends kept)."""
+    _check_space("logspace", start, stop, num)
     if not (start > 0 and stop > 0):
         raise ValueError(f"logspace needs positive ends, got {start}, {stop}")
-    if num < 1:
-        raise ValueError(f"logspace needs num >= 1, got {num}")
     if num == 1:
         return [float(start)]
     a, b = math.log10(start), math.log10(stop)
-    return [float(10 ** (a + (b - a) * i / (num - 1))) for i in range(num)]
+    inner = [float(10 ** (a + (b - a) * i / (num - 1))) for i in range(1, num - 1)]
+    return [float(start), *inner, float(stop)]
 
 
 def linspace(start: float, stop: float, num: int) -> list[float]:
     """``num`` evenly spaced values from ``start`` to ``stop`` (both ends kept)."""
-    if num < 1:
-        raise ValueError(f"linspace needs num >= 1, got {num}")
+    _check_space("linspace", start, stop, num)
     if num == 1:
         return [float(start)]
-    return [float(start + (stop - start) * i / (num - 1)) for i in range(num)]
+    # start (1 - t) + stop t: no overflow of stop - start, and exact at both ends
+    inner = [float(start * (1 - i / (num - 1)) + stop * (i / (num - 1)))
+             for i in range(1, num - 1)]
+    if not all(map(math.isfinite, inner)):
+        raise ValueError(f"linspace({start}, {stop}, {num}) overflows")
+    return [float(start), *inner, float(stop)]
+
+
+def _depth(text: str) -> int:
+    depth = deepest = 0
+    for ch in text:
+        depth += ch in "[{("
+        depth -= ch in "]})"
+        deepest = max(deepest, depth)
+    return deepest
 
 
 def _parser():
@@ -63,6 +86,7 @@ def _typed(func: Callable) -> Callable:
 def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
     """['a=1', 'b=[1,2]', 'c=x'] -> {'a': 1, 'b': [1, 2], 'c': 'x'} (Hydra's grammar, plus
     ``logspace(a,b,n)`` and ``linspace(a,b,n)`` list values for grid axes)."""
+    from hydra.core.override_parser.types import OverrideType
     from hydra.errors import HydraException
 
     parser = _parser()
@@ -70,15 +94,22 @@ def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
     for arg in argv:
         if arg in ("-h", "--help"):
             raise SystemExit(0)
-        if "=" not in arg:
+        if not isinstance(arg, str) or "=" not in arg or arg.startswith("="):
             raise ConfigError(f"argument {arg!r}: expected key=value")
+        if _depth(arg) > MAX_DEPTH:
+            raise ConfigError(f"argument {arg!r:.60}: nested deeper than {MAX_DEPTH} levels")
         try:
             (ov,) = parser.parse_overrides([arg])
             value = ov.value()
         except HydraException as e:
             msg = " ".join(str(e).split())
             raise ConfigError(f"argument {arg!r}: {msg}") from None
+        except RecursionError:
+            raise ConfigError(f"argument {arg!r:.60}: nested too deeply") from None
         key = ov.key_or_group
+        if ov.type != OverrideType.CHANGE or ov.package is not None:
+            raise ConfigError(f"argument {arg!r}: Hydra's +, ++, ~ and @package forms are "
+                              "not supported here; use key=value")
         if ov.is_sweep_override():
             raise ConfigError(f"argument {arg!r}: sweeps are not supported here; use grid")
         if key in out:
