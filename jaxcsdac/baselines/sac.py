@@ -48,10 +48,12 @@ from jaxcsdac.envs.icps import ICPSState
 class SACConfig:
     """Brax SAC's hyperparameters (names as ``sac.train``'s arguments).
 
-    The defaults are sized for Ant on a 2-core CPU (about 10 minutes with compilation and
-    evaluation), not for a converged Ant. Measured there: a gradient step of batch 256 on
-    (256, 256) networks costs about 20 ms and dominates; MJX's Ant step is latency-bound,
-    so more parallel envs per step are nearly free. Hence num_timesteps 200k env steps;
+    The defaults are sized for Ant on a 2-core CPU, not for a converged Ant: the default
+    command (200k env steps, then 30 test episodes) took 12 min there with compilation,
+    under load from other jobs, training at 428 env steps/s. Gradient steps (batch 256,
+    (256, 256) networks) are the cost; MJX's Ant step is latency-bound, so more parallel
+    envs per step are nearly free (a probe with 32 envs and 8 updates per step trained at
+    160 env steps/s). Hence num_timesteps 200k env steps;
     num_envs 64 with grad_updates_per_step 4, one gradient step per 16 env steps (Brax's
     Ant recipe: 2048 envs, 64 updates per step, one per 32); batch_size 256;
     learning_rate 3e-4 and discounting 0.97 (Brax's Ant values); reward_scaling 1 (the
@@ -59,7 +61,7 @@ class SACConfig:
     min_replay_size 8192 random-policy steps before the first update; max_replay_size
     None: num_timesteps (capped at 2^20); Brax's (256, 256) networks; observations
     normalized; num_evals 1 Brax-side evaluation at the end on num_eval_envs 8 envs (a
-    300-step Ant evaluation costs about 30 s here whatever its width; it is progress
+    300-step Ant evaluation costs 30-45 s here whatever its width; it is progress
     only: the reported test is ``evaluate_sac``); episode_length None: the ICPS env's (300).
     """
 
