@@ -11,23 +11,35 @@ x-velocity as the forward reward computes it (the torso's x displacement over on
 step divided by dt = n_frames * timestep).
 
 MJX runs in float32 unless ``jax_enable_x64`` is set; every output of ``step`` is float32.
+
+Two physics engines step the same model (``physics``): ``mjx`` (default), MJX inside the XLA
+program; ``native``, MuJoCo's C engine (``mujoco.mj_step``) on ``native_threads`` host
+threads, called from the program through ``jax.pure_callback`` (a vmapped batch is one
+callback over the whole batch). The native state is a ``NativeData`` (qpos, qvel,
+qacc_warmstart, the torso's xpos, ctrl) stored in float32 between control steps; inside a
+control step MuJoCo runs in float64.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 from etils import epath
+from flax import struct
 from mujoco import mjx
 
 from jaxcsdac.config import ConfigError, check_fields, param
 from jaxcsdac.envs.plant import PlantStep
 
 _SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
+PHYSICS = ("mjx", "native")
 _TORSO = 1  # body index of the torso (0 is the world)
 
 
@@ -47,6 +59,9 @@ class AntConfig:
     iterations: int = param(1, ge=1)  # constraint solver iterations (Brax mjx: 1)
     ls_iterations: int = param(4, ge=1)  # line-search iterations (Brax mjx: 4)
     speed_limit: float = param(2.3, gt=0.0)  # C = max(|v| - speed_limit, 0)
+    # "mjx": MJX inside the XLA program; "native": MuJoCo's C engine through a callback
+    physics: str = param("mjx", choices=PHYSICS)
+    native_threads: int = param(0, ge=0)  # host threads of the native engine (0: all cores)
 
     def __post_init__(self):
         check_fields(self)  # the types, the ranges and relations declared above
@@ -83,9 +98,69 @@ def ant_init_qpos(model: mujoco.MjModel) -> np.ndarray:
         return np.array(model.qpos0, dtype=np.float64)
 
 
+@struct.dataclass
+class NativeData:
+    """The Ant's state under ``physics=native`` (float32, shapes of one env): qpos (nq,),
+    qvel (nv,), qacc_warmstart (nv,) (the solver's warm start, carried as MuJoCo does),
+    xpos (3,) the torso's body position as ``mjData.xpos`` holds it after ``mj_step`` (that
+    of the state before the last physics step, as in MJX), ctrl (nu,)."""
+
+    qpos: jax.Array
+    qvel: jax.Array
+    qacc_warmstart: jax.Array
+    xpos: jax.Array
+    ctrl: jax.Array
+
+
+class NativeEngine:
+    """MuJoCo's C engine on a batch: ``step(qpos, qvel, warm, ctrl)`` runs ``n_frames``
+    ``mj_step`` per env (float64 inside) on a pool of host threads, one ``MjData`` each
+    (``mj_step`` releases the GIL). Used through ``jax.pure_callback``."""
+
+    def __init__(self, model: mujoco.MjModel, n_frames: int, threads: int = 0):
+        self.model, self.n_frames = model, n_frames
+        self.threads = max(1, threads or os.cpu_count() or 1)
+        self._local = threading.local()
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+
+    def _data(self) -> mujoco.MjData:
+        d = getattr(self._local, "data", None)
+        if d is None:
+            d = self._local.data = mujoco.MjData(self.model)
+        return d
+
+    def _run(self, lo, hi, qpos, qvel, warm, ctrl, out):
+        d, n = self._data(), self.n_frames
+        oq, ov, ow, ox = out
+        for i in range(lo, hi):
+            d.time = 0.0
+            d.qpos[:] = qpos[i]
+            d.qvel[:] = qvel[i]
+            d.qacc_warmstart[:] = warm[i]
+            d.ctrl[:] = ctrl[i]
+            mujoco.mj_step(self.model, d, n)
+            oq[i], ov[i], ow[i], ox[i] = d.qpos, d.qvel, d.qacc_warmstart, d.xpos[_TORSO]
+
+    def step(self, qpos, qvel, warm, ctrl):
+        lead = qpos.shape[:-1]
+        flat = [np.asarray(x, np.float64).reshape(-1, x.shape[-1])
+                for x in (qpos, qvel, warm, ctrl)]
+        b = flat[0].shape[0]
+        out = (np.empty((b, self.model.nq)), np.empty((b, self.model.nv)),
+               np.empty((b, self.model.nv)), np.empty((b, 3)))
+        if self._pool is None or b < 2:
+            self._run(0, b, *flat, out)
+        else:
+            k = min(self.threads, b)
+            bounds = [(b * j // k, b * (j + 1) // k) for j in range(k)]
+            for f in [self._pool.submit(self._run, lo, hi, *flat, out) for lo, hi in bounds]:
+                f.result()
+        return tuple(o.astype(np.float32).reshape(lead + o.shape[1:]) for o in out)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Ant:
-    """The Ant plant; its state is an ``mjx.Data``.
+    """The Ant plant; its state is an ``mjx.Data`` (``physics=mjx``) or a ``NativeData``.
 
     ``eq=False``: the dataclass holds an ``mjx.Model`` (not hashable), so instances compare
     and hash by identity. The models are built in ``__post_init__`` from ``cfg``.
@@ -98,6 +173,7 @@ class Ant:
     mj_model: mujoco.MjModel = dataclasses.field(init=False, repr=False)
     mjx_model: mjx.Model = dataclasses.field(init=False, repr=False)
     init_qpos: jax.Array = dataclasses.field(init=False, repr=False)
+    native: NativeEngine | None = dataclasses.field(init=False, repr=False)
 
     def __post_init__(self):
         if not isinstance(self.cfg, AntConfig):
@@ -110,6 +186,10 @@ class Ant:
         object.__setattr__(self, "mj_model", mj_model)
         object.__setattr__(self, "mjx_model", mjx.put_model(mj_model, impl="jax"))
         object.__setattr__(self, "init_qpos", jnp.asarray(ant_init_qpos(mj_model)))
+        native = None
+        if self.cfg.physics == "native":
+            native = NativeEngine(mj_model, self.cfg.n_frames, self.cfg.native_threads)
+        object.__setattr__(self, "native", native)
 
     @property
     def dt(self) -> float:
@@ -120,13 +200,21 @@ class Ant:
         """(27,) float32 concat(qpos[2:] (13,), qvel (14,)), as Brax's ``_get_obs``."""
         return jnp.concatenate([data.qpos[2:], data.qvel]).astype(jnp.float32)
 
-    def reset(self, key: jax.Array) -> tuple[mjx.Data, jax.Array]:
+    def reset(self, key: jax.Array) -> tuple[mjx.Data | NativeData, jax.Array]:
         """Brax's reset: qpos = init_qpos + U(-noise, noise), qvel = noise * N(0, 1).
+
+        Only the positions are computed (``mjx.kinematics``: the free joint's quaternion is
+        normalized in qpos and xpos set, bit for bit as ``mjx.forward`` does), not the full
+        ``mjx.forward``: ``mjx.step`` recomputes every derived quantity at its start from
+        qpos, qvel, ctrl and qacc_warmstart (0 here, as after ``mjx.forward``), and the obs
+        and reward read only qpos, qvel and the torso's xpos. So the obs and every later
+        step are those of a forwarded reset (velocity- and force-derived fields such as
+        ``cvel`` or ``efc_*`` stay 0 in the returned data until its first step).
 
         Args:
           key: a PRNG key.
         Returns:
-          (mjx.Data after ``mjx.forward``, obs (27,)).
+          (mjx.Data, or NativeData under ``physics=native``; obs (27,)).
         """
         _, key_q, key_v = jax.random.split(key, 3)  # the same split as Brax's Ant.reset
         m = self.mjx_model
@@ -135,15 +223,31 @@ class Ant:
             key_q, (self.mj_model.nq,), m.qpos0.dtype, -noise, noise
         )
         qvel = noise * jax.random.normal(key_v, (self.mj_model.nv,), m.qpos0.dtype)
-        data = mjx.make_data(m).replace(qpos=qpos, qvel=qvel)
-        data = mjx.forward(m, data)
+        data = mjx.kinematics(m, mjx.make_data(m).replace(qpos=qpos, qvel=qvel))
+        if self.native is not None:
+            data = NativeData(qpos=data.qpos, qvel=data.qvel,
+                              qacc_warmstart=jnp.zeros_like(data.qvel),
+                              xpos=data.xpos[_TORSO], ctrl=data.ctrl)
         return data, self.obs(data)
+
+    def _native_step(self, data: NativeData, u: jax.Array) -> NativeData:
+        """n_frames ``mj_step`` in MuJoCo's C engine, through ``jax.pure_callback``; under
+        vmap the whole batch is one callback (``vmap_method="broadcast_all"``)."""
+        f32 = jnp.float32
+        shapes = (jax.ShapeDtypeStruct(data.qpos.shape, f32),
+                  jax.ShapeDtypeStruct(data.qvel.shape, f32),
+                  jax.ShapeDtypeStruct(data.qvel.shape, f32),
+                  jax.ShapeDtypeStruct((3,), f32))
+        qpos, qvel, warm, xpos = jax.pure_callback(
+            self.native.step, shapes, data.qpos, data.qvel, data.qacc_warmstart, u,
+            vmap_method="broadcast_all")
+        return NativeData(qpos=qpos, qvel=qvel, qacc_warmstart=warm, xpos=xpos, ctrl=u)
 
     def step(self, data: mjx.Data, u: jax.Array) -> PlantStep:
         """Holds ctrl = clip(u, -1, 1) for n_frames MJX physics steps.
 
         Args:
-          data: the ``mjx.Data`` before the step.
+          data: the ``mjx.Data`` (or ``NativeData``) before the step.
           u: (8,) the input in [-1, 1] (clipped).
         Returns:
           PlantStep(state=mjx.Data, obs (27,), reward, terminated, constraint), the last three
@@ -151,12 +255,17 @@ class Ant:
         """
         m = self.mjx_model
         u = jnp.clip(u, -1.0, 1.0).astype(data.ctrl.dtype)
-        nxt = jax.lax.fori_loop(
-            0, self.cfg.n_frames, lambda _, d: mjx.step(m, d), data.replace(ctrl=u)
-        )
+        if self.native is not None:
+            nxt = self._native_step(data, u)
+            x0, x1 = data.xpos, nxt.xpos
+        else:
+            nxt = jax.lax.fori_loop(
+                0, self.cfg.n_frames, lambda _, d: mjx.step(m, d), data.replace(ctrl=u)
+            )
+            x0, x1 = data.xpos[_TORSO], nxt.xpos[_TORSO]
         # Brax: velocity = (x.pos after - x.pos before) / dt, x.pos being data.xpos.
-        v = (nxt.xpos[_TORSO, 0] - data.xpos[_TORSO, 0]) / self.dt
-        z = nxt.xpos[_TORSO, 2]
+        v = (x1[0] - x0[0]) / self.dt
+        z = x1[2]
         ctrl_cost = self.cfg.ctrl_cost_weight * jnp.sum(jnp.square(u))
         contact_cost = 0.0  # Brax's use_contact_forces=False
         # Brax with terminate_when_unhealthy=True pays the healthy reward unconditionally.

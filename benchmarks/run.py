@@ -1,0 +1,355 @@
+"""The throughput benchmark suite: ``python -m benchmarks.run [key=value ...]``.
+
+Keys (Hydra-style ``key=value``, lists as ``[a,b]``):
+  quick=false           a tiny, seconds-long run (tests): short windows, one round
+  envs=[cartpole,ant]   which envs
+  batches=[32,128,512]  batch sizes (total envs) on one device
+  multi_batches=[128]   batch sizes at more than one device
+  brax_batches=[128]    batch sizes of Brax's PPO reference (each compiles Brax's trainer)
+  devices=[1,2]         host device counts, one worker process each
+                        (``--xla_force_host_platform_device_count``)
+  physics=[mjx,native]  Ant physics engines (``env_config.physics``)
+  brax=true             run Brax's PPO reference
+  out=benchmarks/results
+  readme=null           a README path: also write its ``throughput`` block
+
+Writes OUT/benchmarks.json (every measurement), OUT/benchmarks.md (tables with the machine,
+versions and command) and OUT/steps_per_s.png (steps/s against batch size). See
+benchmarks/worker.py for what each measurement is and benchmarks/NOTES.md for the findings.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from importlib import metadata
+from typing import Any
+
+DEFAULTS: dict[str, Any] = {
+    "quick": False, "envs": ["cartpole", "ant"], "batches": [32, 128, 512],
+    "multi_batches": [128], "brax_batches": [128], "devices": [1, 2],
+    "physics": ["mjx", "native"], "brax": True, "out": "benchmarks/results", "readme": None,
+}
+GOALS = (
+    ("csdac_train_vs_brax_ppo", ">= 1", 1.0),
+    ("csdac_native_train_vs_brax_ppo", ">= 2", 2.0),
+    ("fused_env_vs_raw_mjx", ">= 0.9", 0.9),
+    ("train_vs_rollout", ">= 0.5", 0.5),
+    ("ant_train_compile_s", "<= 60", 60.0),
+)
+
+
+def _as_list(v) -> list:
+    return list(v) if isinstance(v, (list, tuple)) else [v]
+
+
+def options(argv: list[str]) -> dict:
+    from jaxcsdac.cli import parse_overrides
+
+    opts = dict(DEFAULTS)
+    given = parse_overrides(argv)
+    unknown = sorted(set(given) - set(DEFAULTS) - {"rounds", "min_s", "brax_steps", "threads"})
+    if unknown:
+        raise SystemExit(f"error: unknown benchmark key {unknown[0]!r}; "
+                         f"known: {', '.join(sorted(DEFAULTS))}")
+    opts.update(given)
+    for k in ("envs", "batches", "multi_batches", "brax_batches", "devices", "physics"):
+        opts[k] = _as_list(opts[k])
+    return opts
+
+
+def versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def machine() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        with open("/proc/meminfo") as f:
+            mem_gb = int(f.readline().split()[1]) / 2**20
+    except (OSError, ValueError, IndexError):
+        mem_gb = None
+    return {"cpu": cpu, "cores": os.cpu_count(), "memory_gb": mem_gb,
+            "system": f"{platform.system()} {platform.release()}", "arch": platform.machine()}
+
+
+def run_workers(opts: dict) -> list[dict]:
+    """One worker process per device count; returns their results."""
+    results = []
+    keys = ("quick", "envs", "physics", "brax", "brax_batches", "rounds", "min_s", "brax_steps",
+            "threads")
+    for n in opts["devices"]:
+        batches = opts["batches"] if n == 1 else opts["multi_batches"]
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, "worker.json")
+            args = [f"devices={n}", f"batches=[{','.join(str(b) for b in batches)}]"]
+            for k in keys:
+                if k not in opts:
+                    continue
+                v = opts[k]
+                if isinstance(v, list):
+                    v = f"[{','.join(str(x) for x in v)}]"
+                elif isinstance(v, bool):
+                    v = str(v).lower()
+                args.append(f"{k}={v}")
+            env = dict(os.environ)
+            flags = [f for f in env.get("XLA_FLAGS", "").split()
+                     if "xla_force_host_platform_device_count" not in f]
+            if n > 1:
+                flags.append(f"--xla_force_host_platform_device_count={n}")
+            env["XLA_FLAGS"] = " ".join(flags)
+            env.setdefault("JAX_PLATFORMS", "cpu")
+            cmd = [sys.executable, "-m", "benchmarks.worker", path, *args]
+            print(f"running: {shlex.join(cmd[1:])}", file=sys.stderr, flush=True)
+            t0 = time.perf_counter()
+            subprocess.run(cmd, env=env, check=True)
+            with open(path) as f:
+                res = json.load(f)
+            res["wall_s"] = time.perf_counter() - t0
+            results.append(res)
+    return results
+
+
+# --- derived numbers ---
+
+def _row(rows, **match):
+    for r in rows:
+        if all(r.get(k) == v for k, v in match.items()):
+            return r
+    return None
+
+
+def goals(rows: list[dict], refs: list[dict]) -> list[dict]:
+    """Each goal of issue 6 as measured ratios (one line per device count and batch)."""
+    out = []
+    for ref in refs:
+        if ref["kind"] != "brax_ppo" or "env_steps_per_s" not in ref:
+            continue
+        for phys, name, target in (("mjx", "csdac_train_vs_brax_ppo", 1.0),
+                                   ("native", "csdac_native_train_vs_brax_ppo", 2.0)):
+            r = _row(rows, env="ant", physics=phys, level="train", batch=ref["batch"],
+                     devices=ref["devices"])
+            if r:
+                ratio = r["env_steps_per_s"] / ref["env_steps_per_s"]
+                out.append({"goal": name, "devices": ref["devices"], "batch": ref["batch"],
+                            "value": ratio, "target": f">= {target:g}", "met": ratio >= target,
+                            "detail": f"{r['env_steps_per_s']:.0f} / {ref['env_steps_per_s']:.0f}"
+                                      " env steps/s"})
+    for ref in refs:
+        if ref["kind"] != "raw_mjx_step":
+            continue
+        r = _row(rows, env="ant", physics="mjx", level="env", batch=ref["batch"],
+                 devices=ref["devices"])
+        if r:
+            ratio = r["physics_steps_per_s"] / ref["physics_steps_per_s"]
+            out.append({"goal": "fused_env_vs_raw_mjx", "devices": ref["devices"],
+                        "batch": ref["batch"], "value": ratio, "target": ">= 0.9",
+                        "met": ratio >= 0.9,
+                        "detail": f"{r['physics_steps_per_s']:.0f} / "
+                                  f"{ref['physics_steps_per_s']:.0f} physics steps/s"})
+    for r in rows:
+        if r["level"] != "train":
+            continue
+        roll = _row(rows, env=r["env"], physics=r["physics"], level="rollout", batch=r["batch"],
+                    devices=r["devices"])
+        if roll:
+            ratio = r["env_steps_per_s"] / roll["env_steps_per_s"]
+            out.append({"goal": "train_vs_rollout", "env": r["env"], "physics": r["physics"],
+                        "devices": r["devices"], "batch": r["batch"], "value": ratio,
+                        "target": ">= 0.5", "met": ratio >= 0.5,
+                        "detail": f"{r['env_steps_per_s']:.0f} / {roll['env_steps_per_s']:.0f}"
+                                  " env steps/s"})
+        if r["env"] == "ant":
+            out.append({"goal": "ant_train_compile_s", "physics": r["physics"],
+                        "devices": r["devices"], "batch": r["batch"], "value": r["compile_s"],
+                        "target": "<= 60", "met": r["compile_s"] <= 60.0,
+                        "detail": "lower + compile of one training iteration"})
+    return out
+
+
+# --- outputs ---
+
+def _fmt(x, digits=0) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:,.{digits}f}"
+    return str(x)
+
+
+def markdown(report: dict) -> str:
+    m, v = report["machine"], report["versions"]
+    lines = [
+        "# Throughput benchmarks", "",
+        f"Command: `{report['command']}` ({report['date']}, {report['wall_s']:.0f} s).", "",
+        f"Machine: {m['cpu']}, {m['cores']} cores, "
+        f"{_fmt(m['memory_gb'], 0)} GB, {m['system']} ({m['arch']}); CPU backend.", "",
+        "Versions: " + ", ".join(f"{k} {val}" for k, val in v.items() if val), "",
+        "env steps/s: control steps of one env per second (Ant: 5 physics steps each); physics "
+        "steps/s: MuJoCo steps of one env per second. Medians of interleaved calls.", "",
+        "## Goals (issue 6)", "",
+        "| goal | devices | batch | env / physics | measured | target | met | from |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for g in report["goals"]:
+        what = "/".join(x for x in (g.get("env"), g.get("physics")) if x) or "ant"
+        val = f"{g['value']:.1f} s" if g["goal"].endswith("_s") else f"{g['value']:.2f}"
+        lines.append(f"| {g['goal']} | {g['devices']} | {g['batch']} | {what} | {val} | "
+                     f"{g['target']} | {'yes' if g['met'] else '**no**'} | {g['detail']} |")
+    lines += ["", "## jaxcsdac", "",
+              "| env | physics | level | devices | batch | env steps/s | physics steps/s | "
+              "compile s | XLA temp MB |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(report["rows"], key=lambda r: (r["env"], r["physics"], r["level"],
+                                                   r["devices"], r["batch"])):
+        lines.append(f"| {r['env']} | {r['physics']} | {r['level']} | {r['devices']} | "
+                     f"{r['batch']} | {_fmt(r['env_steps_per_s'])} | "
+                     f"{_fmt(r.get('physics_steps_per_s'))} | {r['compile_s']:.1f} | "
+                     f"{_fmt(r.get('temp_mb'), 1)} |")
+    lines += ["", "## References (Ant)", "",
+              "| reference | devices | batch | env steps/s | physics steps/s | notes |",
+              "|---|---|---|---|---|---|"]
+    for r in sorted(report["references"], key=lambda r: (r["kind"], r.get("devices", 1),
+                                                         r["batch"])):
+        if "error" in r:
+            note = f"failed: {r['error']}"
+        elif r["kind"] == "brax_ppo":
+            note = (f"Brax's training/sps; compile ~{r['compile_s_estimate']:.0f} s; "
+                    f"{r['networks']}")
+        elif r["kind"] == "raw_mjx_step":
+            note = f"jit(scan(vmap(mjx.step))); compile {r['compile_s']:.1f} s"
+        elif r["kind"] == "native_mj_step":
+            note = "mj_step in a Python loop, 1 thread"
+        else:
+            note = f"mujoco.rollout, {r.get('threads')} threads"
+        lines.append(f"| {r['kind']} | {r.get('devices', 1)} | {r['batch']} | "
+                     f"{_fmt(r.get('env_steps_per_s'))} | {_fmt(r.get('physics_steps_per_s'))} "
+                     f"| {note} |")
+    lines += ["", "Peak resident memory per worker process: " + ", ".join(
+        f"{w['devices']} device(s) {w['peak_rss_mb']:.0f} MB" for w in report["workers"]) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def plot(report: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = sorted({r["env"] for r in report["rows"]})
+    fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(6 * max(1, len(envs)), 4.5),
+                             squeeze=False)
+    for ax, env in zip(axes[0], envs, strict=False):
+        series: dict[str, list] = {}
+        for r in report["rows"]:
+            if r["env"] == env:
+                key = f"{r['level']} ({r['physics']}, {r['devices']} dev)"
+                series.setdefault(key, []).append((r["batch"], r["env_steps_per_s"]))
+        if env == "ant":
+            for r in report["references"]:
+                if "error" in r:
+                    continue
+                key = f"{r['kind']} ({r.get('devices', 1)} dev)"
+                val = r.get("env_steps_per_s")
+                if r["kind"] != "brax_ppo":  # physics steps -> control steps of 5
+                    val = r["physics_steps_per_s"] / 5.0
+                series.setdefault(key, []).append((r["batch"], val))
+        for key, pts in sorted(series.items()):
+            pts.sort()
+            ref = key.split(" ")[0] not in ("env", "rollout", "train")
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], "--" if ref else "-",
+                    marker="o", label=key)
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xlabel("batch (envs)")
+        ax.set_ylabel("env steps/s" + (" (physics steps / 5 for references)"
+                                       if env == "ant" else ""))
+        ax.set_title(env)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def readme_block(md: str) -> str:
+    """The README's ``throughput`` block: the goals and the jaxcsdac table of benchmarks.md."""
+    keep, on = [], False
+    for line in md.splitlines():
+        if line.startswith("## "):
+            on = line.startswith("## Goals") or line.startswith("## References")
+            if on:
+                keep.append("**" + line[3:] + "**")
+            continue
+        if on or line.startswith("Command:") or line.startswith("Machine:"):
+            keep.append(line)
+    return "\n".join(keep).strip()
+
+
+def write_readme(readme: str, md_path: str) -> None:
+    from jaxcsdac.report import replace_block
+
+    with open(md_path) as f:
+        md = f.read()
+    with open(readme) as f:
+        text = f.read()
+    with open(readme, "w") as f:
+        f.write(replace_block(text, "throughput", readme_block(md)))
+
+
+def main(argv: list[str]) -> int:
+    if argv and argv[0] == "readme":  # python -m benchmarks.run readme README.md [MD]
+        md = argv[2] if len(argv) > 2 else os.path.join(DEFAULTS["out"], "benchmarks.md")
+        write_readme(argv[1] if len(argv) > 1 else "README.md", md)
+        return 0
+    opts = options(argv)
+    t0 = time.perf_counter()
+    workers = run_workers(opts)
+    rows = [r for w in workers for r in w["rows"]]
+    refs = [r for w in workers for r in w["references"]]
+    report = {
+        "command": shlex.join(["python", "-m", "benchmarks.run", *argv]),
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "machine": machine(), "versions": versions(), "options": opts,
+        "rows": rows, "references": refs, "goals": goals(rows, refs),
+        "workers": [{"devices": w["devices"], "peak_rss_mb": w["peak_rss_mb"],
+                     "wall_s": w["wall_s"]} for w in workers],
+        "wall_s": time.perf_counter() - t0,
+    }
+    out = opts["out"]
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "benchmarks.json"), "w") as f:
+        json.dump(report, f, indent=1)
+    md = markdown(report)
+    with open(os.path.join(out, "benchmarks.md"), "w") as f:
+        f.write(md)
+    plot(report, os.path.join(out, "steps_per_s.png"))
+    if opts["readme"]:
+        write_readme(opts["readme"], os.path.join(out, "benchmarks.md"))
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
