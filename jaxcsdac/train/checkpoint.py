@@ -2,8 +2,11 @@
 states, keys), so that a resumed run continues bit for bit.
 
 Orbax writes each step into a temporary folder and renames it when complete, so a kill
-during a write never leaves a half-written step among ``all_steps``. A step that fails to
-restore (truncated or corrupted files) is reported and the previous one is tried.
+during a write never leaves a half-written step among ``all_steps`` (a leftover
+``N.orbax-checkpoint-tmp-*`` folder is ignored). A step that fails to restore (truncated or
+corrupted files, say from a disk that lost unsynced data) is reported and the previous one is
+tried; when the resumed run reaches that step again, the unreadable folder is kept aside as
+``N.unreadable`` and the step is written anew (tests/train/test_checkpoint.py).
 Nothing here unpickles: arrays go through tensorstore, metadata through JSON.
 """
 
@@ -52,6 +55,12 @@ class Checkpoints:
         return sorted(self.manager.all_steps())
 
     def save(self, step: int, state: Any, meta: dict) -> None:
+        if step in self.steps():
+            # Only an unreadable step that a resume fell back past can be in the way (orbax
+            # refuses to overwrite it, even with force): keep it aside, then write anew.
+            aside = self._set_aside(step)
+            print(f"warning: checkpoint step {step} in {self.directory} is replaced; the old "
+                  f"one is kept as {os.path.basename(aside)}", file=sys.stderr)
         self.manager.save(
             step,
             args=ocp.args.Composite(state=ocp.args.StandardSave(_flat(state)),
@@ -59,6 +68,15 @@ class Checkpoints:
             force=True,
         )
         self.manager.wait_until_finished()
+
+    def _set_aside(self, step: int) -> str:
+        base = os.path.join(self.directory, f"{step}.unreadable")
+        aside, n = base, 1
+        while os.path.exists(aside):
+            aside, n = f"{base}.{n}", n + 1
+        os.rename(os.path.join(self.directory, str(step)), aside)
+        self.manager.reload()
+        return aside
 
     def restore_latest(self, abstract_state: Any) -> tuple[int, Any, dict]:
         """Restores the newest step that loads; falls back past corrupt ones."""
