@@ -30,3 +30,60 @@ def test_env_defaults_and_round_trip():
     assert cfg.num_envs == 256 and cfg.mu1 == 0.5 and cfg.env_kwargs == {"num_embb_users": 4}
     again = TrainConfig.from_flat(cfg.to_flat())
     assert again == cfg
+
+
+def _specced_fields():
+    import dataclasses
+
+    from jaxcsdac.agents.csdac import AgentConfig
+    from jaxcsdac.config import field_specs
+    from jaxcsdac.envs import plant_config_class
+    from jaxcsdac.envs.icps import ICPSConfig
+    from jaxcsdac.envs.ofdma import NetworkConfig
+
+    out = []
+    for env, classes in (("cartpole", (TrainConfig, AgentConfig, ICPSConfig, NetworkConfig,
+                                       plant_config_class("cartpole"))),
+                         ("ant", (plant_config_class("ant"),))):
+        for cls in classes:
+            specs = field_specs(cls)
+            for f in dataclasses.fields(cls):
+                if cls is ICPSConfig and f.name.startswith("mu"):
+                    continue  # the trainer's keys on the command line
+                out.append(pytest.param(env, f, specs[f.name], id=f"{env}-{f.name}"))
+    return out
+
+
+@pytest.mark.parametrize("env, field, spec", _specced_fields())
+def test_allowed_edges_pass_as_the_table_says(env, field, spec):
+    """Closed bounds are accepted, values just inside open bounds too, and every choice: the
+    README's ``allowed`` column (Spec.describe) and the check (Spec.check) agree."""
+    import math
+
+    from jaxcsdac.config import describe_field
+
+    text = describe_field(field, spec)
+    inside = []
+    if spec.ge is not None:
+        assert f">= {spec.ge:g}" in text or f"[{spec.ge:g}," in text, text
+        inside.append(spec.ge)
+    if spec.le is not None:
+        assert f"{spec.le:g}]" in text, text
+        inside.append(spec.le)
+    if spec.gt is not None:
+        assert f"> {spec.gt:g}" in text or f"({spec.gt:g}," in text, text
+        inside.append(math.nextafter(spec.gt, math.inf))
+    if spec.lt is not None:
+        assert f"{spec.lt:g})" in text, text
+        inside.append(math.nextafter(spec.lt, -math.inf))
+    if spec.choices is not None:
+        inside += list(spec.choices)
+    for value in inside:
+        if "int" in str(field.type) and not isinstance(value, str):
+            value = int(value)
+        value = [value] if str(field.type).startswith("tuple") else value
+        try:
+            resolve_config({"env": env, field.name: value})
+        except ConfigError as e:  # only a relation between keys may refuse it
+            own = str(e).startswith(f"{field.name}:")
+            assert not own or (spec.relation and spec.relation[1] in str(e)), (value, str(e))
