@@ -1,8 +1,9 @@
 """Writes a run's results into the README between markers, so that the README's tables
 come from the command shown beside them, never typed by hand.
 
-``python -m jaxcsdac.report README.md NAME RUN_DIR`` replaces the text between
-``<!-- BEGIN results:NAME -->`` and ``<!-- END results:NAME -->``;
+``python -m jaxcsdac.report README.md NAME SOURCE`` replaces the text between
+``<!-- BEGIN results:NAME -->`` and ``<!-- END results:NAME -->`` with SOURCE's table (a run
+folder's eval.json, a grid run folder's grid.csv, or a benchmark's Markdown file);
 ``python -m jaxcsdac.report compare OUT.png LABEL=RUN_DIR ...`` draws their learning curves
 side by side; ``python -m jaxcsdac.report keys README.md`` writes the table of config keys.
 """
@@ -78,6 +79,55 @@ def config_keys_markdown(env: str = "cartpole") -> str:
     return "\n".join(lines)
 
 
+def grid_markdown(run_dir: str, readme_dir: str) -> str:
+    """A grid run's table (mean ± std over seeds per weight triple, Pareto-optimal rows in
+    bold) and its front figure, copied to ``docs/`` beside the README."""
+    import csv
+    import shutil
+
+    import yaml
+
+    with open(os.path.join(run_dir, "grid.csv")) as f:
+        rows = list(csv.DictReader(f))
+    with open(os.path.join(run_dir, "pareto.csv")) as f:
+        front = {(r["mu1"], r["mu2"], r["mu3"]) for r in csv.DictReader(f)}
+    with open(os.path.join(run_dir, "grid.yaml")) as f:
+        grid = yaml.safe_load(f)
+    with open(os.path.join(run_dir, "config.yaml")) as f:
+        cfg = yaml.safe_load(f)
+    with open(os.path.join(run_dir, "timing.json")) as f:
+        timing = json.load(f)
+    axes = " ".join(f"grid.{k}={json.dumps(grid[k]).replace(' ', '')}"
+                    for k in ("mu1", "mu2", "mu3") if grid[k])
+    lines = [f"`python -m jaxcsdac.train env={cfg['env']} total_env_steps="
+             f"{cfg['total_env_steps']} {axes} grid.seeds={grid['seeds']} "
+             f"run_dir={run_dir}`: {timing['points']} training runs in "
+             f"**{timing['grid_run_wall_s']:.0f} s** (batches of {timing['batch_size']} "
+             f"points, {timing['devices']} device(s), {os.cpu_count()} CPU cores). "
+             f"Mean ± std over seeds of the {cfg['eval_episodes']}-episode test means; "
+             "**bold**: Pareto-optimal.",
+             "", "| mu1 | mu2 | mu3 | updates | radiated power (W) | BS power (W) | "
+             "violations | control return | failed episodes |", "|---" * 9 + "|"]
+
+    def pm(r, k, fmt):
+        return f"{fmt.format(float(r[k + '_mean']))} ± {fmt.format(float(r[k + '_std']))}"
+
+    for r in rows:
+        on = (r["mu1"], r["mu2"], r["mu3"]) in front
+        b = "**" if on else ""
+        lines.append(f"| {b}{float(r['mu1']):.3g}{b} | {float(r['mu2']):.3g} | "
+                     f"{float(r['mu3']):.3g} | {b}{pm(r, 'updates', '{:.1f}')}{b} | "
+                     f"{b}{pm(r, 'mean_power_w', '{:.3g}')}{b} | "
+                     f"{pm(r, 'mean_bs_power_w', '{:.4g}')} | {pm(r, 'violations', '{:.1f}')} "
+                     f"| {pm(r, 'control_return', '{:.1f}')} | {r['failed_episodes']} |")
+    docs = os.path.join(readme_dir, "docs")
+    fig = os.path.join(run_dir, "figures", "pareto_front.png")
+    if os.path.isdir(docs) and os.path.exists(fig):
+        shutil.copy(fig, os.path.join(docs, "grid_pareto_front.png"))
+        lines += ["", "![Pareto front of the grid](docs/grid_pareto_front.png)"]
+    return "\n".join(lines)
+
+
 def replace_block(text: str, name: str, body: str) -> str:
     begin, end = f"<!-- BEGIN results:{name} -->", f"<!-- END results:{name} -->"
     if begin not in text or end not in text:
@@ -105,11 +155,18 @@ def main(argv: list[str]) -> int:
         print("usage: python -m jaxcsdac.report README.md NAME RUN_DIR | keys README.md | "
               "compare OUT.png LABEL=RUN_DIR ...", file=sys.stderr)
         return 2
-    readme, name, run_dir = argv
+    readme, name, source = argv
+    if source.endswith(".md"):  # a table a benchmark wrote
+        with open(source) as f:
+            body = f.read().strip()
+    elif os.path.exists(os.path.join(source, "grid.csv")):
+        body = grid_markdown(source, os.path.dirname(os.path.abspath(readme)))
+    else:
+        body = results_markdown(source)
     with open(readme) as f:
         text = f.read()
     with open(readme, "w") as f:
-        f.write(replace_block(text, name, results_markdown(run_dir)))
+        f.write(replace_block(text, name, body))
     return 0
 
 

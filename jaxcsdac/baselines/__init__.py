@@ -12,7 +12,18 @@ from jaxcsdac.baselines.model_based import (
     model_based_policy,
     run_model_based_episodes,
 )
-from jaxcsdac.baselines.sac import SACConfig, evaluate_sac, sac_policy, train_sac
+
+_SAC = ("SACConfig", "evaluate_sac", "sac_policy", "train_sac")
+
+
+def __getattr__(name):
+    # SAC imports brax (slow, and it prints a warning): only when asked for.
+    if name in _SAC:
+        from jaxcsdac.baselines import sac
+
+        return getattr(sac, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "Allocation", "AllocationConfig", "ETCConfig", "ETCEnv", "ETCState", "LQRConfig",

@@ -33,6 +33,7 @@ def grid_main(overrides: dict, grid_flat: dict) -> int:
     from jaxcsdac.train.grid import (
         GridConfig,
         format_grid_table,
+        grid_mesh,
         grid_points,
         grid_run,
         request_host_devices,
@@ -42,6 +43,7 @@ def grid_main(overrides: dict, grid_flat: dict) -> int:
     grid = GridConfig.from_flat(grid_flat)
     request_host_devices(grid.devices)  # before JAX starts its CPU backend
     cfg = resolve_config(overrides)
+    grid_mesh(grid.devices)  # enough devices? (checked before the run folder is touched)
     n = len(grid_points(cfg, grid))
     print(f"training a {cfg.env} grid of {n} points: {cfg.num_iterations} iterations x "
           f"{cfg.num_envs} envs x {cfg.unroll_length} steps each", file=sys.stderr)

@@ -494,3 +494,27 @@ def format_grid_table(grid_rows: list[dict], front: list[dict], run_dir: str = "
 __all__ = ["GridConfig", "GridPoint", "format_grid_table", "grid_points", "grid_run",
            "pareto_mask", "pareto_rows", "request_host_devices", "split_grid_overrides",
            "train_grid_batch"]
+
+
+def load_grid_point(run_dir: str, point: int):
+    """The trainer and final TrainState of one grid point of a finished (or interrupted)
+    grid run, for evaluation or figures: (trainer, state, iteration)."""
+    from jaxcsdac.train.run import load_config
+
+    cfg = load_config(run_dir)
+    with open(os.path.join(run_dir, "grid.yaml")) as f:
+        grid = GridConfig.from_flat(yaml.safe_load(f))
+    points = grid_points(cfg, grid)
+    if not 0 <= point < len(points):
+        raise ConfigError(f"point: {point} is not in this grid of {len(points)} points")
+    with open(os.path.join(run_dir, "timing.json")) as f:
+        batch = json.load(f)["batch_size"]
+    trainer = make_train(cfg)
+    b, slot = divmod(point, batch)
+    keys = jnp.stack([jax.random.PRNGKey(0)] * batch)
+    w = Weights.create(*([jnp.zeros(batch)] * 3))
+    abstract = jax.eval_shape(jax.vmap(trainer.init), keys, w)
+    ckpt = Checkpoints(os.path.join(run_dir, "batches", f"{b:04d}", "checkpoints"))
+    step, ts, _ = ckpt.restore_latest(abstract)
+    ckpt.close()
+    return trainer, jax.tree.map(lambda x: x[slot], ts), step

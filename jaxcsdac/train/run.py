@@ -196,8 +196,8 @@ def train_run(cfg: TrainConfig, progress_fn: Callable[[list[dict]], None] | None
     return {"run_dir": run_dir, "state": ts, "eval": summary}
 
 
-def load_run(run_dir: str) -> tuple[Trainer, TrainState, int]:
-    """The trainer and latest good checkpoint of a run folder (for evaluation)."""
+def load_config(run_dir: str) -> TrainConfig:
+    """The validated TrainConfig a run folder was trained with."""
     saved = os.path.join(run_dir, "config.yaml")
     if not os.path.exists(saved):
         raise ConfigError(f"run_dir: {run_dir!r} holds no config.yaml (not a run folder)")
@@ -208,9 +208,12 @@ def load_run(run_dir: str) -> tuple[Trainer, TrainState, int]:
         raise ConfigError(f"run_dir: {saved} is not valid YAML ({e.__class__.__name__})") from None
     if not isinstance(flat, dict):
         raise ConfigError(f"run_dir: {saved} does not hold a config mapping")
-    flat = {k: v for k, v in flat.items() if k != "resume"}
-    cfg = TrainConfig.from_flat(flat)
-    trainer = make_train(cfg)
+    return TrainConfig.from_flat({k: v for k, v in flat.items() if k != "resume"})
+
+
+def load_run(run_dir: str) -> tuple[Trainer, TrainState, int]:
+    """The trainer and latest good checkpoint of a run folder (for evaluation)."""
+    trainer = make_train(load_config(run_dir))
     ckpt = Checkpoints(os.path.join(run_dir, "checkpoints"))
     abstract = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     step, ts, _ = ckpt.restore_latest(abstract)
@@ -218,4 +221,4 @@ def load_run(run_dir: str) -> tuple[Trainer, TrainState, int]:
     return trainer, ts, step
 
 
-__all__ = ["load_run", "prepare_run_dir", "resolve_config", "train_run"]
+__all__ = ["load_config", "load_run", "prepare_run_dir", "resolve_config", "train_run"]

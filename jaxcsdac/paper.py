@@ -1,0 +1,361 @@
+"""The paper's experiments (SPEC §9) in one command, on the same envs and test protocol:
+
+    python -m jaxcsdac.paper [out=runs/paper] [seeds=3] [parts=[cartpole,ant]] [readme=README.md]
+
+Cart-pole: CSDAC, the periodic (time-triggered) baseline, and the model-based disjoint design
+(LQR + Luo's event trigger + minimum-power allocation). Ant: CSDAC, the same trainer with the
+Lyapunov term off (lambda = 0), and Brax's SAC. CSDAC and periodic train their seeds as one
+vmapped grid (``jaxcsdac.train.grid``); every method is tested on the same ``episodes`` x 300
+steps. Writes ``OUT/paper_results.json``, ``OUT/paper_results.md`` and figures under
+``OUT/figures``; with ``readme=README.md`` the table goes into its ``results:paper`` block.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from jaxcsdac.config import ConfigError, check_positive_int, check_range, check_type
+
+TABLE_METRICS = ("updates", "delivered_updates", "mean_power_w", "mean_bs_power_w",
+                 "violations", "episode_length", "control_return", "network_return",
+                 "qos_ratio")
+# SPEC §9: the paper's headline numbers (reproduced in kind, not to the digit).
+PAPER = {
+    "cartpole": {"csdac_updates": 46, "model_based_updates": 102,
+                 "update_reduction": 0.55, "power_reduction": 0.64},
+    "ant": {"csdac_violations": "about zero", "sac_violations": "violates"},
+}
+PARTS = ("cartpole", "ant")
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperConfig:
+    """Budgets of every experiment (env steps per training seed)."""
+
+    out: str = "runs/paper"
+    seeds: int = 3
+    episodes: int = 50
+    cartpole_steps: int = 2_000_000
+    ant_steps: int = 1_000_000
+    sac_steps: int = 200_000
+    sac_seeds: int = 1
+    sigma: float = 0.2  # the event trigger's threshold of the model-based baseline
+    parts: tuple[str, ...] = PARTS
+    readme: str | None = None
+    resume: bool = False
+    # Train-config overrides for every training (``train.num_envs=64``): e.g. a faster run.
+    train: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        check_type("out", self.out, str)
+        for k in ("seeds", "episodes", "cartpole_steps", "ant_steps", "sac_steps",
+                  "sac_seeds"):
+            check_positive_int(k, getattr(self, k))
+        check_range("sigma", self.sigma, 0.0, None, low_open=True)
+        check_type("resume", self.resume, bool)
+        if self.readme is not None:
+            check_type("readme", self.readme, str)
+        for k in ("env", "run_dir", "resume", "total_env_steps", "eval_episodes"):
+            if k in self.train:
+                raise ConfigError(f"train.{k}: set by the paper command itself")
+        if not isinstance(self.parts, tuple) or not self.parts:
+            raise ConfigError(f"parts: expected a non-empty list of {list(PARTS)}")
+        for p in self.parts:
+            if p not in PARTS:
+                raise ConfigError(f"parts: unknown part {p!r}; known: {', '.join(PARTS)}")
+
+    @classmethod
+    def from_flat(cls, flat: dict) -> PaperConfig:
+        known = {f.name for f in dataclasses.fields(cls)} - {"train"}
+        train = {k[len("train."):]: v for k, v in flat.items() if k.startswith("train.")}
+        flat = {k: v for k, v in flat.items() if not k.startswith("train.")}
+        for k in flat:
+            if k not in known:
+                raise ConfigError(f"unknown paper key {k!r}; known: {', '.join(sorted(known))}")
+        if "parts" in flat:
+            v = flat["parts"]
+            flat = {**flat, "parts": tuple(v) if isinstance(v, list) else (v,)}
+        return cls(**flat, train=train)
+
+
+def _stats(values) -> dict:
+    v = np.asarray([np.nan if x is None else x for x in values], np.float64)
+    return {"mean": float(np.nanmean(v)), "std": float(np.nanstd(v)), "n": int(len(v))}
+
+
+def _from_seed_rows(rows: list[dict], episodes: int) -> dict:
+    """A method's entry from per-seed evaluation rows (each the mean over its episodes)."""
+    out = {k: _stats([r[k] for r in rows]) for k in TABLE_METRICS}
+    out["failed_episodes"] = int(sum(r["failed_episodes"] for r in rows))
+    out["test_episodes"] = int(episodes * len(rows))
+    out["over"] = "training seeds"
+    return out
+
+
+def _from_summary(summaries: list[dict]) -> dict:
+    """A method's entry from eval.json summaries: over seeds if several, else episodes."""
+    if len(summaries) == 1:
+        s = summaries[0]
+        out = {k: {"mean": s["mean"][k], "std": s["std"][k], "n": s["episodes"]}
+               for k in TABLE_METRICS}
+        out["over"] = "test episodes"
+    else:
+        out = {k: _stats([s["mean"][k] for s in summaries]) for k in TABLE_METRICS}
+        out["over"] = "training seeds"
+    out["failed_episodes"] = int(sum(s["episodes"] - s["full_length_episodes"]
+                                     for s in summaries))
+    out["test_episodes"] = int(sum(s["episodes"] for s in summaries))
+    return out
+
+
+def _train_seeds(cfg: PaperConfig, name: str, overrides: dict) -> tuple[dict, str]:
+    from jaxcsdac.train.grid import GridConfig, grid_run
+    from jaxcsdac.train.run import resolve_config
+
+    run_dir = os.path.join(cfg.out, name)
+    tcfg = resolve_config({**overrides, **cfg.train, "run_dir": run_dir,
+                           "eval_episodes": cfg.episodes,
+                           "resume": cfg.resume and os.path.exists(run_dir)})
+    out = grid_run(tcfg, GridConfig(seeds=cfg.seeds))
+    entry = _from_seed_rows(out["points"], cfg.episodes)
+    entry["train_wall_s"] = out["wall_s"]
+    entry["env_steps_per_seed"] = tcfg.num_iterations * tcfg.steps_per_iteration
+    return entry, run_dir
+
+
+def _point_figures(run_dir: str) -> None:
+    """The test-episode figures (Figs. 4-12 in kind) of a grid run's first seed."""
+    import jax
+
+    from jaxcsdac import plots
+    from jaxcsdac.evaluate import EVAL_SEED, agent_policy, run_episodes
+    from jaxcsdac.train.grid import load_grid_point
+
+    trainer, ts, _ = load_grid_point(run_dir, 0)
+    _, trace = run_episodes(trainer.env, agent_policy(trainer, ts),
+                            jax.random.PRNGKey(EVAL_SEED), 4, trainer.default_hparams())
+    figs = os.path.join(run_dir, "figures")
+    os.makedirs(figs, exist_ok=True)
+    plots.episode_figures(jax.tree.map(np.asarray, trace), trainer.env, figs)
+
+
+def run_cartpole(cfg: PaperConfig) -> dict:
+    import jax
+
+    from jaxcsdac import plots
+    from jaxcsdac.baselines import run_model_based_episodes
+    from jaxcsdac.envs import make_env
+    from jaxcsdac.evaluate import EVAL_SEED, summarize
+
+    res = {}
+    common = {"env": "cartpole", "total_env_steps": cfg.cartpole_steps}
+    res["csdac"], csdac_dir = _train_seeds(cfg, "cartpole-csdac", common)
+    _point_figures(csdac_dir)
+    res["periodic"], periodic_dir = _train_seeds(cfg, "cartpole-periodic",
+                                                 {**common, "periodic": True})
+    env = make_env("cartpole")
+    t0 = time.perf_counter()
+    per, trace = run_model_based_episodes(env, jax.random.PRNGKey(EVAL_SEED), cfg.episodes,
+                                          cfg.sigma)
+    summary = summarize(per, env.episode_length)
+    res["model_based"] = _from_summary([summary])
+    res["model_based"]["sigma"] = cfg.sigma
+    res["model_based"]["eval_wall_s"] = time.perf_counter() - t0
+    figs = os.path.join(cfg.out, "cartpole-model-based", "figures")
+    os.makedirs(figs, exist_ok=True)
+    plots.episode_figures(jax.tree.map(np.asarray, trace), env, figs)
+    c, m = res["csdac"], res["model_based"]
+    res["margins_vs_model_based"] = {
+        "update_reduction": 1 - c["updates"]["mean"] / m["updates"]["mean"],
+        "radiated_power_reduction": 1 - c["mean_power_w"]["mean"] / m["mean_power_w"]["mean"],
+        "bs_power_reduction": 1 - c["mean_bs_power_w"]["mean"] / m["mean_bs_power_w"]["mean"],
+        "csdac_failed_episodes": c["failed_episodes"],
+    }
+    return res
+
+
+def run_ant(cfg: PaperConfig) -> dict:
+    from jaxcsdac.baselines.sac import SACConfig, evaluate_sac, train_sac
+    from jaxcsdac.envs import make_env
+
+    res = {}
+    common = {"env": "ant", "total_env_steps": cfg.ant_steps}
+    res["csdac"], csdac_dir = _train_seeds(cfg, "ant-csdac", common)
+    _point_figures(csdac_dir)
+    res["csdac_lambda0"], _ = _train_seeds(cfg, "ant-lambda0", {**common, "lyapunov": False})
+    env = make_env("ant")
+    summaries, walls = [], []
+    for s in range(cfg.sac_seeds):
+        run_dir = os.path.join(cfg.out, f"ant-sac-seed{s}")
+        saved = os.path.join(run_dir, "eval.json")
+        if cfg.resume and os.path.exists(saved):
+            with open(saved) as f:
+                summaries.append(json.load(f))
+            continue
+        make_policy, params, metrics = train_sac(
+            env, SACConfig(num_timesteps=cfg.sac_steps, seed=s))
+        walls.append(metrics["sac/wall_s"])
+        summaries.append(evaluate_sac(env, make_policy, params, cfg.episodes,
+                                      run_dir=run_dir))
+    res["sac"] = _from_summary(summaries)
+    res["sac"]["env_steps_per_seed"] = cfg.sac_steps
+    res["sac"]["train_wall_s"] = float(sum(walls)) if walls else None
+    return res
+
+
+# --- the table and figures ---
+LABELS = {"csdac": "CSDAC", "periodic": "periodic (beta = 1)",
+          "model_based": "model-based disjoint", "csdac_lambda0": "CSDAC, lambda = 0",
+          "sac": "SAC (Brax)"}
+COLUMNS = (("updates", "updates", "{:.1f}"), ("delivered_updates", "delivered", "{:.1f}"),
+           ("mean_power_w", "radiated power (W)", "{:.3g}"),
+           ("mean_bs_power_w", "BS power (W)", "{:.4g}"),
+           ("violations", "violations", "{:.1f}"), ("episode_length", "length", "{:.0f}"),
+           ("control_return", "control return", "{:.1f}"), ("qos_ratio", "QoS", "{:.2f}"))
+
+
+def markdown(results: dict) -> str:
+    lines = []
+    for part, title in (("cartpole", "Cart-pole"), ("ant", "Ant")):
+        if part not in results:
+            continue
+        res = results[part]
+        lines += [f"**{title}** (per 300-step test episode; mean ± std over training "
+                  "seeds, or over test episodes where the budget says so)", "",
+                  "| method | " + " | ".join(c[1] for c in COLUMNS) +
+                  " | failed episodes | budget |",
+                  "|---" * (len(COLUMNS) + 3) + "|"]
+        for name, label in LABELS.items():
+            if name not in res:
+                continue
+            e = res[name]
+            cells = [f"{fmt.format(e[k]['mean'])} ± {fmt.format(e[k]['std'])}"
+                     for k, _, fmt in COLUMNS]
+            budget = (f"{e['env_steps_per_seed']:,} steps x {e[COLUMNS[0][0]]['n']} seeds"
+                      if "env_steps_per_seed" in e and e["over"] == "training seeds" else
+                      f"{e['env_steps_per_seed']:,} steps, 1 seed (± over episodes)"
+                      if "env_steps_per_seed" in e else
+                      f"no training, sigma {e.get('sigma')} (± over episodes)")
+            lines.append(f"| {label} | " + " | ".join(cells) +
+                         f" | {e['failed_episodes']}/{e['test_episodes']} | {budget} |")
+        lines.append("")
+        if part == "cartpole" and "margins_vs_model_based" in res:
+            mg, pp = res["margins_vs_model_based"], PAPER["cartpole"]
+            lines.append(
+                f"CSDAC against the model-based design: **{100 * mg['update_reduction']:.0f}%"
+                f" fewer updates** (paper: {100 * pp['update_reduction']:.0f}%, "
+                f"{pp['csdac_updates']} vs {pp['model_based_updates']}), "
+                f"**{100 * mg['radiated_power_reduction']:.0f}% less radiated power** and "
+                f"{100 * mg['bs_power_reduction']:.1f}% less BS power (paper: "
+                f"{100 * pp['power_reduction']:.0f}% less downlink power); CSDAC failed "
+                f"episodes: {mg['csdac_failed_episodes']}.")
+            lines.append("")
+        if part == "ant":
+            lines.append("Paper: CSDAC about zero violations of the speed constraint; SAC "
+                         "violates it.")
+            lines.append("")
+    return "\n".join(lines).rstrip()
+
+
+def figures(results: dict, out: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxcsdac import plots
+
+    figs = os.path.join(out, "figures")
+    os.makedirs(figs, exist_ok=True)
+    for part, keys in (("cartpole", ("updates", "mean_power_w", "mean_bs_power_w")),
+                       ("ant", ("violations", "control_return", "episode_length"))):
+        if part not in results:
+            continue
+        res = results[part]
+        names = [n for n in LABELS if n in res]
+        fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4))
+        for ax, k in zip(axes, keys, strict=True):
+            ax.bar(range(len(names)), [res[n][k]["mean"] for n in names],
+                   yerr=[res[n][k]["std"] for n in names], capsize=3, color="tab:blue")
+            ax.set_xticks(range(len(names)), [LABELS[n] for n in names], rotation=20,
+                          ha="right", fontsize=8)
+            ax.set_title(k, fontsize=9)
+            ax.grid(axis="y", alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(figs, f"{part}_methods.png"), dpi=110)
+        plt.close(fig)
+    if "ant" in results:
+        curves = {}
+        for label, name in (("CSDAC", "ant-csdac"), ("lambda = 0", "ant-lambda0")):
+            path = os.path.join(out, name, "batches", "0000", "metrics.jsonl")
+            if os.path.exists(path):
+                with open(path) as f:
+                    rows = [json.loads(line) for line in f]
+                curves[label] = [r for r in rows if r["slot"] == 0]
+        if curves:
+            plots.compare_curves(curves, os.path.join(figs, "ant_learning_curves.png"),
+                                 keys=["return", "violations", "episode_length", "lambda"])
+
+
+def run_paper(cfg: PaperConfig) -> dict:
+    from jaxcsdac.train.run import resolve_config
+
+    for part in cfg.parts:  # every train override checked before anything compiles
+        resolve_config({"env": part, **cfg.train})
+    os.makedirs(cfg.out, exist_ok=True)
+    path = os.path.join(cfg.out, "paper_results.json")
+    results: dict = {}
+    if cfg.resume and os.path.exists(path):
+        with open(path) as f:
+            results = json.load(f)
+    t0 = time.perf_counter()
+    for part, fn in (("cartpole", run_cartpole), ("ant", run_ant)):
+        if part in cfg.parts and not (cfg.resume and part in results):
+            results[part] = fn(cfg)
+            results["config"] = dataclasses.asdict(cfg)
+            results["paper"] = PAPER
+            with open(path + ".tmp", "w") as f:  # after each part: a kill loses one part
+                json.dump(results, f, indent=1)
+            os.replace(path + ".tmp", path)
+    results.setdefault("wall_s", {})
+    results["wall_s"]["last_call"] = time.perf_counter() - t0
+    with open(path, "w") as f:
+        json.dump(results, f, indent=1)
+    md = markdown(results)
+    with open(os.path.join(cfg.out, "paper_results.md"), "w") as f:
+        f.write(md + "\n")
+    figures(results, cfg.out)
+    if cfg.readme:
+        from jaxcsdac.report import replace_block
+
+        with open(cfg.readme) as f:
+            text = f.read()
+        with open(cfg.readme, "w") as f:
+            f.write(replace_block(text, "paper", md))
+    return results
+
+
+def main(argv: list[str]) -> int:
+    from jaxcsdac.cli import parse_overrides
+
+    cfg = PaperConfig.from_flat(parse_overrides(argv))
+    results = run_paper(cfg)
+    print(markdown(results))
+    print(f"written: {os.path.join(cfg.out, 'paper_results.json')}", file=sys.stderr)
+    return 0
+
+
+def entry() -> None:
+    from jaxcsdac.cli import run_cli
+
+    raise SystemExit(run_cli(main))
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,62 @@
+"""The paper command end to end on a tiny cart-pole budget: every method on the same test
+protocol, the JSON, the Markdown table with the margins, the figures; and its errors."""
+
+import json
+import os
+
+import pytest
+
+from jaxcsdac.cli import run_cli
+from jaxcsdac.paper import PaperConfig, main, markdown, run_paper
+
+TINY_TRAIN = {"num_envs": 16, "unroll_length": 16, "update_epochs": 2, "num_minibatches": 2,
+              "hidden": [16, 16], "log_every": 2, "progress": False}
+
+
+@pytest.mark.timeout(900)
+def test_paper_cartpole_tiny(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text("x\n<!-- BEGIN results:paper -->\nold\n<!-- END results:paper -->\ny\n")
+    cfg = PaperConfig(out=str(tmp_path / "paper"), seeds=2, episodes=3,
+                      cartpole_steps=16 * 16 * 2, parts=("cartpole",), readme=str(readme),
+                      train=TINY_TRAIN)
+    res = run_paper(cfg)
+    cp = res["cartpole"]
+    assert set(cp) >= {"csdac", "periodic", "model_based", "margins_vs_model_based"}
+    assert cp["csdac"]["updates"]["n"] == 2 and cp["csdac"]["test_episodes"] == 6
+    assert cp["model_based"]["over"] == "test episodes"
+    # periodic sends an update at every step it is alive
+    per = cp["periodic"]
+    assert per["updates"]["mean"] == pytest.approx(per["episode_length"]["mean"])
+    with open(tmp_path / "paper" / "paper_results.json") as f:
+        assert json.load(f)["cartpole"]["csdac"]["updates"] == cp["csdac"]["updates"]
+    text = readme.read_text()
+    assert "old" not in text and "CSDAC against the model-based design" in text
+    assert "| periodic (beta = 1) |" in text
+    for fig in ("figures/cartpole_methods.png", "cartpole-csdac/figures/state_response.png",
+                "cartpole-model-based/figures/state_response.png"):
+        assert os.path.exists(tmp_path / "paper" / fig), fig
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["seeds=0"], "seeds"), (["parts=[cartpole,car]"], "unknown part"),
+    (["sigma=-1"], "sigma"), (["speed=2"], "unknown paper key"),
+    (["train.num_envs=0"], "num_envs"), (["train.total_env_steps=5"], "set by the paper"),
+])
+def test_paper_bad_input_is_one_line(argv, needle, capsys, tmp_path):
+    code = run_cli(main, [f"out={tmp_path / 'p'}", *argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and needle in err[0], err
+
+
+def test_markdown_reports_ant_rows():
+    e = {k: {"mean": 1.0, "std": 0.5, "n": 2} for k in (
+        "updates", "delivered_updates", "mean_power_w", "mean_bs_power_w", "violations",
+        "episode_length", "control_return", "network_return", "qos_ratio")}
+    ant = {"csdac": {**e, "over": "training seeds", "failed_episodes": 0,
+                     "test_episodes": 100, "env_steps_per_seed": 1000},
+           "sac": {**e, "over": "test episodes", "failed_episodes": 3, "test_episodes": 50,
+                   "env_steps_per_seed": 500}}
+    md = markdown({"ant": ant})
+    assert "| CSDAC |" in md and "| SAC (Brax) |" in md and "3/50" in md
+    assert "1 seed (± over episodes)" in md
