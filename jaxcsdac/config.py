@@ -114,7 +114,10 @@ class Spec:
         if self.relation is None:
             return
         op, ref = self.relation
-        other = math.prod(getattr(cfg, f.strip()) for f in ref.split("*"))
+        refs = [getattr(cfg, f.strip()) for f in ref.split("*")]
+        if any(r is None for r in refs):  # an optional field left unset: nothing to compare
+            return
+        other = math.prod(refs)
         if op == "divides":
             ok = other % value == 0
         else:
