@@ -6,6 +6,7 @@ Keys (Hydra-style ``key=value``, lists as ``[a,b]``):
   batches=[32,128,512]  batch sizes (total envs) on one device
   multi_batches=[128]   batch sizes at more than one device
   brax_batches=[128]    batch sizes of Brax's PPO reference (each compiles Brax's trainer)
+  ant_train_batches=[128]  batches of the Ant rollout/train programs (minutes of compile each)
   devices=[1,2]         host device counts, one worker process each
                         (``--xla_force_host_platform_device_count``)
   physics=[mjx,native]  Ant physics engines (``env_config.physics``)
@@ -27,14 +28,14 @@ import platform
 import shlex
 import subprocess
 import sys
-import tempfile
 import time
 from importlib import metadata
 from typing import Any
 
 DEFAULTS: dict[str, Any] = {
     "quick": False, "envs": ["cartpole", "ant"], "batches": [32, 128, 512],
-    "multi_batches": [128], "brax_batches": [128], "devices": [1, 2],
+    "multi_batches": [128], "brax_batches": [128], "ant_train_batches": [128],
+    "devices": [1, 2],
     "physics": ["mjx", "native"], "brax": True, "out": "benchmarks/results", "readme": None,
 }
 GOALS = (
@@ -60,7 +61,8 @@ def options(argv: list[str]) -> dict:
         raise SystemExit(f"error: unknown benchmark key {unknown[0]!r}; "
                          f"known: {', '.join(sorted(DEFAULTS))}")
     opts.update(given)
-    for k in ("envs", "batches", "multi_batches", "brax_batches", "devices", "physics"):
+    for k in ("envs", "batches", "multi_batches", "brax_batches", "ant_train_batches",
+              "devices", "physics"):
         opts[k] = _as_list(opts[k])
     return opts
 
@@ -97,37 +99,38 @@ def machine() -> dict:
 def run_workers(opts: dict) -> list[dict]:
     """One worker process per device count; returns their results."""
     results = []
-    keys = ("quick", "envs", "physics", "brax", "brax_batches", "rounds", "min_s", "brax_steps",
-            "threads")
+    keys = ("quick", "envs", "physics", "brax", "brax_batches", "ant_train_batches", "rounds",
+            "min_s", "brax_steps", "threads")
     for n in opts["devices"]:
         batches = opts["batches"] if n == 1 else opts["multi_batches"]
-        with tempfile.TemporaryDirectory() as tmp:
-            path = os.path.join(tmp, "worker.json")
-            args = [f"devices={n}", f"batches=[{','.join(str(b) for b in batches)}]"]
-            for k in keys:
-                if k not in opts:
-                    continue
-                v = opts[k]
-                if isinstance(v, list):
-                    v = f"[{','.join(str(x) for x in v)}]"
-                elif isinstance(v, bool):
-                    v = str(v).lower()
-                args.append(f"{k}={v}")
-            env = dict(os.environ)
-            flags = [f for f in env.get("XLA_FLAGS", "").split()
-                     if "xla_force_host_platform_device_count" not in f]
-            if n > 1:
-                flags.append(f"--xla_force_host_platform_device_count={n}")
-            env["XLA_FLAGS"] = " ".join(flags)
-            env.setdefault("JAX_PLATFORMS", "cpu")
-            cmd = [sys.executable, "-m", "benchmarks.worker", path, *args]
-            print(f"running: {shlex.join(cmd[1:])}", file=sys.stderr, flush=True)
-            t0 = time.perf_counter()
-            subprocess.run(cmd, env=env, check=True)
-            with open(path) as f:
-                res = json.load(f)
-            res["wall_s"] = time.perf_counter() - t0
-            results.append(res)
+        os.makedirs(opts["out"], exist_ok=True)
+        # each worker's JSON is kept (OUT/worker_devices_N.json)
+        path = os.path.join(opts["out"], f"worker_devices_{n}.json")
+        args = [f"devices={n}", f"batches=[{','.join(str(b) for b in batches)}]"]
+        for k in keys:
+            if k not in opts:
+                continue
+            v = opts[k]
+            if isinstance(v, list):
+                v = f"[{','.join(str(x) for x in v)}]"
+            elif isinstance(v, bool):
+                v = str(v).lower()
+            args.append(f"{k}={v}")
+        env = dict(os.environ)
+        flags = [f for f in env.get("XLA_FLAGS", "").split()
+                 if "xla_force_host_platform_device_count" not in f]
+        if n > 1:
+            flags.append(f"--xla_force_host_platform_device_count={n}")
+        env["XLA_FLAGS"] = " ".join(flags)
+        env.setdefault("JAX_PLATFORMS", "cpu")
+        cmd = [sys.executable, "-m", "benchmarks.worker", path, *args]
+        print(f"running: {shlex.join(cmd[1:])}", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        subprocess.run(cmd, env=env, check=True)
+        with open(path) as f:
+            res = json.load(f)
+        res["wall_s"] = time.perf_counter() - t0
+        results.append(res)
     return results
 
 

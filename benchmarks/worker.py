@@ -278,8 +278,9 @@ def brax_ppo(batch: int, epochs_steps: int, quick: bool) -> dict:
 
     One training step collects one unroll of ``CONTROL_UNROLL`` steps from ``batch`` envs
     (batch_size * num_minibatches = num_envs) and makes 4 epochs x 4 minibatches, as CSDAC's
-    iteration does. Two epochs of ``epochs_steps`` training steps each; the first includes
-    the compile, the second's ``training/sps`` (Brax's own measure) is reported.
+    iteration does. Three epochs of ``epochs_steps`` training steps each: the first includes
+    the compile and the second a re-trace (Brax's pmapped epoch is traced again on its
+    second call), so the third's ``training/sps`` (Brax's own measure) is reported.
     """
     import jax
     from brax import envs
@@ -297,17 +298,16 @@ def brax_ppo(batch: int, epochs_steps: int, quick: bool) -> dict:
             walltimes.append(float(metrics["training/walltime"]))
 
     t0 = time.perf_counter()
-    ppo.train(environment=env, num_timesteps=2 * epochs_steps * per_step, num_evals=3,
+    ppo.train(environment=env, num_timesteps=3 * epochs_steps * per_step, num_evals=4,
               run_evals=False, num_envs=batch, episode_length=300,
               unroll_length=CONTROL_UNROLL, batch_size=batch // minibatches,
               num_minibatches=minibatches, num_updates_per_batch=4,
               normalize_observations=True, seed=0, progress_fn=progress)
     total = time.perf_counter() - t0
-    first = walltimes[0] if walltimes else float("nan")
-    second = (walltimes[1] - walltimes[0]) if len(walltimes) > 1 else float("nan")
+    epochs = [b - a for a, b in zip([0.0, *walltimes[:-1]], walltimes, strict=True)]
     return {"env_steps_per_s": sps[-1], "training_steps_per_epoch": epochs_steps,
-            "epoch_s": second, "first_epoch_s": first,
-            "compile_s_estimate": first - second, "total_s": total,
+            "epoch_s": epochs[-1], "epochs_s": epochs, "epochs_sps": sps,
+            "compile_s_estimate": epochs[0] - epochs[-1], "total_s": total,
             "devices": jax.device_count(),
             "networks": "Brax defaults (policy 4x32, value 5x256)"}
 
@@ -331,6 +331,8 @@ def run_worker(opts: dict) -> dict:
     batches = [int(b) for b in opts["batches"]]
     physics = list(opts.get("physics", ["mjx", "native"]))
     brax_batches = [int(b) for b in opts.get("brax_batches", batches)]
+    # Ant's rollout/train programs compile in minutes: only at these batches
+    ant_train_batches = [int(b) for b in opts.get("ant_train_batches", batches)]
     results: dict[str, Any] = {"devices": devices, "rows": [], "references": []}
     log = lambda msg: print(f"[devices={devices}] {msg}", file=sys.stderr, flush=True)  # noqa: E731
 
@@ -347,12 +349,14 @@ def run_worker(opts: dict) -> dict:
                 log(f"{env_name} batch {batch} physics {phys}: compiling")
                 t = env_steps_for(env_name, batch, quick)
                 progs = [env_program(env_name, batch, devices, t, env_kw, "env")]
-                trainer = trainer_for(env_name, batch, devices, env_kw)
-                progs.append(rollout_program(trainer, batch, devices, "rollout"))
-                progs.append(train_program(trainer, batch, devices, "train"))
+                trainer = None
+                if env_name != "ant" or batch in ant_train_batches:
+                    trainer = trainer_for(env_name, batch, devices, env_kw)
+                    progs.append(rollout_program(trainer, batch, devices, "rollout"))
+                    progs.append(train_program(trainer, batch, devices, "train"))
                 raw = None
                 if env_name == "ant" and phys == "mjx":
-                    raw = mjx_program(batch, devices, t * trainer.env.plant.cfg.n_frames, "raw_mjx")
+                    raw = mjx_program(batch, devices, t * progs[0].physics_per_step, "raw_mjx")
                     progs.append(raw)
                 log(f"{env_name} batch {batch} physics {phys}: timing")
                 interleave(progs, rounds, min_s)

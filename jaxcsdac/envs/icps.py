@@ -130,6 +130,37 @@ class ICPSConfig:
         return Weights.create(self.mu1, self.mu2, self.mu3)
 
 
+def _reset_where_done(env, done, k_reset, weights, key, nxt):
+    """The auto-reset of one env: a fresh episode's state where ``done``, else ``nxt``."""
+    fresh = env.reset(k_reset, weights).replace(key=key)
+    return jax.tree.map(lambda a, b: jnp.where(done > 0, a, b).astype(b.dtype), fresh, nxt)
+
+
+def _auto_reset(env, done, k_reset, weights, key, nxt):
+    """``_reset_where_done`` whose vmapped form skips the reset when no env of the batch is
+    done. Under ``vmap`` a ``lax.cond`` on a per-env predicate becomes a select that computes
+    both branches, so a plain auto-reset computes a fresh episode for every env at every
+    step. Here the batched rule computes them (all, vmapped, then the same per-env select)
+    only behind one ``lax.cond`` on ``any(done)`` of the batch: the numbers are bit for bit
+    those of the plain select; the work is skipped on steps where no episode ended."""
+
+    @jax.custom_batching.custom_vmap
+    def f(done, k_reset, weights, key, nxt):
+        return _reset_where_done(env, done, k_reset, weights, key, nxt)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, done, k_reset, weights, key, nxt):
+        args = (done, k_reset, weights, key, nxt)
+        args = jax.tree.map(
+            lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
+            args, tuple(in_batched))
+        batched = jax.vmap(lambda *a: _reset_where_done(env, *a))
+        out = jax.lax.cond(jnp.any(args[0] > 0), lambda a: batched(*a), lambda a: a[-1], args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return f(done, k_reset, weights, key, nxt)
+
+
 def cascade_first_obs(first_obs: jax.Array, beta: jax.Array) -> jax.Array:
     """S^1[k] as the first module sees it: the env's part plus the base module's beta[k]."""
     b = jnp.asarray(beta, first_obs.dtype)[..., None]
@@ -253,8 +284,7 @@ class ICPSEnv:
             u_held=u_applied, prev_assign=assign, qos=link.qos, t=t, key=key, obs=obs,
         )
         if self.cfg.auto_reset:
-            fresh = self.reset(k_reset, w).replace(key=key)
-            nxt = jax.tree.map(lambda a, b: jnp.where(done > 0, a, b), fresh, nxt)
+            nxt = _auto_reset(self, done, k_reset, w, key, nxt)
 
         info = StepInfo(
             beta=beta, delivered=delivered, u_applied=u_applied, tx_power=link.tx_power,

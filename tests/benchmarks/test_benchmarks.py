@@ -1,0 +1,72 @@
+"""The benchmark suite in its quick mode: it runs, and writes the JSON, Markdown and plot with
+the expected fields. No wall-clock number is asserted."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+LEVELS = {"env", "rollout", "train"}
+
+
+def _run(tmp_path, *args) -> dict:
+    out = tmp_path / "results"
+    cmd = [sys.executable, "-m", "benchmarks.run", "quick=true", f"out={out}", *args]
+    subprocess.run(cmd, cwd=ROOT, check=True, timeout=1500)
+    with open(out / "benchmarks.json") as f:
+        report = json.load(f)
+    md = (out / "benchmarks.md").read_text()
+    assert (out / "steps_per_s.png").stat().st_size > 0
+    for key in ("command", "date", "machine", "versions", "rows", "references", "goals",
+                "workers", "wall_s"):
+        assert key in report, key
+    assert report["versions"]["jax"] and report["machine"]["cores"]
+    assert "Versions: " in md and "Machine: " in md and "benchmarks.run" in md
+    return report, md
+
+
+@pytest.mark.timeout(900)
+def test_quick_cartpole_suite(tmp_path):
+    report, md = _run(tmp_path, "envs=[cartpole]", "batches=[4]", "devices=[1]")
+    rows = report["rows"]
+    assert {r["level"] for r in rows} == LEVELS
+    for r in rows:
+        assert r["env"] == "cartpole" and r["batch"] == 4 and r["devices"] == 1
+        for k in ("env_steps_per_s", "compile_s", "median_call_s", "steps_per_call"):
+            assert r[k] > 0, k
+    goals = {g["goal"] for g in report["goals"]}
+    assert goals == {"train_vs_rollout"}
+    assert "| train_vs_rollout | 1 | 4 |" in md
+    assert report["workers"][0]["peak_rss_mb"] > 0
+
+    # the README block is generated from benchmarks.md by the readme command
+    readme = tmp_path / "README.md"
+    block = "<!-- BEGIN results:throughput -->\nold\n<!-- END results:throughput -->"
+    readme.write_text(f"x\n{block}\n")
+    subprocess.run([sys.executable, "-m", "benchmarks.run", "readme", str(readme),
+                    str(tmp_path / "results" / "benchmarks.md")], cwd=ROOT, check=True,
+                   timeout=120)
+    text = readme.read_text()
+    assert "old" not in text and "train_vs_rollout" in text
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1500)
+def test_quick_ant_suite_two_devices(tmp_path):
+    """Ant with both physics engines, the references and 2 host devices (minutes)."""
+    report, md = _run(tmp_path, "envs=[ant]", "batches=[4]", "multi_batches=[4]",
+                      "brax_batches=[4]", "ant_train_batches=[4]", "devices=[1,2]")
+    rows = report["rows"]
+    assert {(r["physics"], r["level"], r["devices"]) for r in rows} == {
+        (p, lv, d) for p in ("mjx", "native") for lv in LEVELS for d in (1, 2)}
+    kinds = {(r["kind"], r.get("devices", 1)) for r in report["references"]}
+    assert {("raw_mjx_step", 1), ("raw_mjx_step", 2), ("brax_ppo", 1), ("brax_ppo", 2),
+            ("native_mj_step", 1)} <= kinds
+    goals = {g["goal"] for g in report["goals"]}
+    assert {"csdac_train_vs_brax_ppo", "csdac_native_train_vs_brax_ppo", "fused_env_vs_raw_mjx",
+            "train_vs_rollout", "ant_train_compile_s"} <= goals
