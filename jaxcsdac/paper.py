@@ -39,7 +39,8 @@ class PaperConfig:
     """Budgets of every experiment (env steps per training seed)."""
 
     out: str = "runs/paper"
-    seeds: int = 3
+    seeds: int = 3  # cart-pole training seeds (CSDAC, periodic)
+    ant_seeds: int = 2  # Ant training seeds (CSDAC, lambda = 0)
     episodes: int = 50
     cartpole_steps: int = 2_000_000
     ant_steps: int = 1_000_000
@@ -54,8 +55,8 @@ class PaperConfig:
 
     def __post_init__(self):
         check_type("out", self.out, str)
-        for k in ("seeds", "episodes", "cartpole_steps", "ant_steps", "sac_steps",
-                  "sac_seeds"):
+        for k in ("seeds", "ant_seeds", "episodes", "cartpole_steps", "ant_steps",
+                  "sac_steps", "sac_seeds"):
             check_positive_int(k, getattr(self, k))
         check_range("sigma", self.sigma, 0.0, None, low_open=True)
         check_type("resume", self.resume, bool)
@@ -114,7 +115,8 @@ def _from_summary(summaries: list[dict]) -> dict:
     return out
 
 
-def _train_seeds(cfg: PaperConfig, name: str, overrides: dict) -> tuple[dict, str]:
+def _train_seeds(cfg: PaperConfig, name: str, overrides: dict,
+                 seeds: int) -> tuple[dict, str]:
     from jaxcsdac.train.grid import GridConfig, grid_run
     from jaxcsdac.train.run import resolve_config
 
@@ -122,7 +124,7 @@ def _train_seeds(cfg: PaperConfig, name: str, overrides: dict) -> tuple[dict, st
     tcfg = resolve_config({**overrides, **cfg.train, "run_dir": run_dir,
                            "eval_episodes": cfg.episodes,
                            "resume": cfg.resume and os.path.exists(run_dir)})
-    out = grid_run(tcfg, GridConfig(seeds=cfg.seeds))
+    out = grid_run(tcfg, GridConfig(seeds=seeds))
     entry = _from_seed_rows(out["points"], cfg.episodes)
     entry["train_wall_s"] = out["wall_s"]
     entry["env_steps_per_seed"] = tcfg.num_iterations * tcfg.steps_per_iteration
@@ -155,10 +157,10 @@ def run_cartpole(cfg: PaperConfig) -> dict:
 
     res = {}
     common = {"env": "cartpole", "total_env_steps": cfg.cartpole_steps}
-    res["csdac"], csdac_dir = _train_seeds(cfg, "cartpole-csdac", common)
+    res["csdac"], csdac_dir = _train_seeds(cfg, "cartpole-csdac", common, cfg.seeds)
     _point_figures(csdac_dir)
     res["periodic"], periodic_dir = _train_seeds(cfg, "cartpole-periodic",
-                                                 {**common, "periodic": True})
+                                                 {**common, "periodic": True}, cfg.seeds)
     env = make_env("cartpole")
     t0 = time.perf_counter()
     per, trace = run_model_based_episodes(env, jax.random.PRNGKey(EVAL_SEED), cfg.episodes,
@@ -186,9 +188,10 @@ def run_ant(cfg: PaperConfig) -> dict:
 
     res = {}
     common = {"env": "ant", "total_env_steps": cfg.ant_steps}
-    res["csdac"], csdac_dir = _train_seeds(cfg, "ant-csdac", common)
+    res["csdac"], csdac_dir = _train_seeds(cfg, "ant-csdac", common, cfg.ant_seeds)
     _point_figures(csdac_dir)
-    res["csdac_lambda0"], _ = _train_seeds(cfg, "ant-lambda0", {**common, "lyapunov": False})
+    res["csdac_lambda0"], _ = _train_seeds(cfg, "ant-lambda0", {**common, "lyapunov": False},
+                                           cfg.ant_seeds)
     env = make_env("ant")
     summaries, walls = [], []
     for s in range(cfg.sac_seeds):

@@ -6,6 +6,7 @@ reward weights x seeds instead, as one vmapped program (``jaxcsdac.train.grid``)
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 from jaxcsdac.cli import parse_overrides, run_cli
@@ -18,9 +19,11 @@ def main(argv: list[str]) -> int:
     if grid is not None:
         return grid_main(overrides, grid)
     from jaxcsdac.evaluate import format_table
-    from jaxcsdac.train.run import resolve_config, train_run
+    from jaxcsdac.train.run import prepare_run_dir, resolve_config, train_run
 
     cfg = resolve_config(overrides)
+    # writable, resumable: checked before anything is printed; the folder named once
+    cfg = dataclasses.replace(cfg, run_dir=prepare_run_dir(cfg))
     print(f"training {cfg.env}: {cfg.num_iterations} iterations x {cfg.num_envs} envs x "
           f"{cfg.unroll_length} steps", file=sys.stderr)
     out = train_run(cfg)
@@ -38,12 +41,13 @@ def grid_main(overrides: dict, grid_flat: dict) -> int:
         grid_run,
         request_host_devices,
     )
-    from jaxcsdac.train.run import resolve_config
+    from jaxcsdac.train.run import prepare_run_dir, resolve_config
 
     grid = GridConfig.from_flat(grid_flat)
     request_host_devices(grid.devices)  # before JAX starts its CPU backend
     cfg = resolve_config(overrides)
     grid_mesh(grid.devices)  # enough devices? (checked before the run folder is touched)
+    cfg = dataclasses.replace(cfg, run_dir=prepare_run_dir(cfg))
     n = len(grid_points(cfg, grid))
     print(f"training a {cfg.env} grid of {n} points: {cfg.num_iterations} iterations x "
           f"{cfg.num_envs} envs x {cfg.unroll_length} steps each", file=sys.stderr)
