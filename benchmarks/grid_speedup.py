@@ -3,7 +3,8 @@ against the same G points run one after another, and the vmapped grid sharded ov
 2 host devices. Each device count runs in its own process (XLA reads the host device count
 once, at start).
 
-    python -m benchmarks.grid_speedup [points=16] [iterations=4] [devices=1,2] [env=cartpole]
+    python -m benchmarks.grid_speedup [points=16] [iterations=4] [devices=[1,2]] [env=cartpole]
+                                      [KEY=VALUE: train config keys, e.g. num_envs=64]
 
 Writes benchmarks/results/grid_speedup.json and .md. Timings: every program is warmed up
 twice first (the second call must not recompile; it is checked), then timed over
@@ -35,7 +36,8 @@ def _timed(fn, repeats: int) -> float:
     return best
 
 
-def measure(env: str, points: int, iterations: int, sequential: bool, repeats: int) -> dict:
+def measure(env: str, points: int, iterations: int, sequential: bool, repeats: int,
+            train: dict | None = None) -> dict:
     """In this process: the vmapped grid over all visible devices, and (if asked) the same
     points one after another on one device."""
     import jax
@@ -44,8 +46,9 @@ def measure(env: str, points: int, iterations: int, sequential: bool, repeats: i
     from jaxcsdac.train.grid import GridConfig, GridPrograms, grid_mesh, grid_points
     from jaxcsdac.train.run import resolve_config
 
-    base = resolve_config({"env": env})
-    cfg = resolve_config({"env": env, "progress": False,
+    train = train or {}
+    base = resolve_config({"env": env, **train})
+    cfg = resolve_config({"env": env, **train, "progress": False,
                           "total_env_steps": iterations * base.steps_per_iteration})
     from jaxcsdac.train.loop import make_train
 
@@ -66,6 +69,11 @@ def measure(env: str, points: int, iterations: int, sequential: bool, repeats: i
     out = {"env": env, "points": points, "iterations": iterations,
            "num_envs": cfg.num_envs, "unroll_length": cfg.unroll_length,
            "devices": mesh.devices.size, "grid_compile_s": compile_s}
+    mem = run.lower(state0).compile().memory_analysis()
+    if mem is not None:  # XLA's own accounting of the grid program's buffers
+        out["program_bytes"] = int(mem.temp_size_in_bytes + mem.argument_size_in_bytes
+                                   + mem.output_size_in_bytes)
+        out["program_bytes_per_point"] = out["program_bytes"] / points
     out["vmapped_s"] = _timed(lambda: run(state0), repeats)
     out["vmapped_cache_size"] = run._cache_size()
     steps = points * iterations * cfg.steps_per_iteration
@@ -84,6 +92,9 @@ def measure(env: str, points: int, iterations: int, sequential: bool, repeats: i
         out["sequential_cache_size"] = run1._cache_size()
         out["sequential_steps_per_s"] = steps / out["sequential_s"]
         out["vmapped_over_sequential"] = out["sequential_s"] / out["vmapped_s"]
+    import resource
+
+    out["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     return out
 
 
@@ -94,7 +105,7 @@ def _child(args: dict) -> dict:
                         f" --xla_force_host_platform_device_count={n}").strip()
     env.setdefault("JAX_PLATFORMS", "cpu")
     cmd = [sys.executable, "-m", "benchmarks.grid_speedup", "child=true",
-           *(f"{k}={v}" for k, v in args.items())]
+           *(f"{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in args.items())]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=3000,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     if res.returncode != 0:
@@ -116,32 +127,44 @@ def markdown(results: list[dict], meta: dict) -> str:
                      f"{one['sequential_s'] / r['vmapped_s']:.2f} |")
     lines += ["", "Compile of the vmapped grid (init + first chunk): " + ", ".join(
         f"{r['grid_compile_s']:.0f} s on {r['devices']} device(s)" for r in results) + "."]
+    if "program_bytes_per_point" in one:
+        per = one["program_bytes_per_point"]
+        lines.append(f"Memory: XLA's buffers for the {one['points']}-point program "
+                     f"{one['program_bytes'] / 2**20:.0f} MiB ({per / 2**20:.1f} MiB per "
+                     f"point, so the paper's 125-point sweep of one weight needs about "
+                     f"{125 * per / 2**30:.2f} GiB in one batch); peak RSS of the process "
+                     f"{one['peak_rss_bytes'] / 2**30:.2f} GiB.")
     return "\n".join(lines)
 
 
-def main(argv: list[str]) -> int:
-    args = dict(a.split("=", 1) for a in argv)
-    env = args.get("env", "cartpole")
-    points = int(args.get("points", 16))
-    iterations = int(args.get("iterations", 4))
-    repeats = int(args.get("repeats", 2))
-    if args.get("child") == "true":
-        out = measure(env, points, iterations, int(args["devices"]) == 1, repeats)
+def main(argv: list[str], results_dir: str = RESULTS) -> int:
+    from jaxcsdac.cli import parse_overrides
+
+    args = parse_overrides(argv)
+    env = args.pop("env", "cartpole")
+    points = int(args.pop("points", 16))
+    iterations = int(args.pop("iterations", 4))
+    repeats = int(args.pop("repeats", 2))
+    child = args.pop("child", False)
+    devices = args.pop("devices", [1, 2])
+    train = args  # the rest: train config keys (num_envs=64, ...)
+    if child:
+        out = measure(env, points, iterations, int(devices) == 1, repeats, train)
         print(json.dumps(out))
         return 0
     import jax
 
-    devices = [int(d) for d in args.get("devices", "1,2").split(",")]
+    devices = devices if isinstance(devices, list) else [devices]
     results = [_child({"env": env, "points": points, "iterations": iterations,
-                       "repeats": repeats, "devices": d}) for d in devices]
+                       "repeats": repeats, "devices": d, **train}) for d in devices]
     meta = {"machine": f"{platform.processor() or platform.machine()}, "
                        f"{os.cpu_count()} cores", "jax": jax.__version__,
             "command": "python -m benchmarks.grid_speedup " + " ".join(argv)}
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, "grid_speedup.json"), "w") as f:
+    os.makedirs(results_dir, exist_ok=True)
+    with open(os.path.join(results_dir, "grid_speedup.json"), "w") as f:
         json.dump({"meta": meta, "results": results}, f, indent=1)
     md = markdown(results, meta)
-    with open(os.path.join(RESULTS, "grid_speedup.md"), "w") as f:
+    with open(os.path.join(results_dir, "grid_speedup.md"), "w") as f:
         f.write(md + "\n")
     print(md)
     return 0
