@@ -13,9 +13,14 @@ Keys (Hydra-style ``key=value``, lists as ``[a,b]``):
   brax=true             run Brax's PPO reference
   out=benchmarks/results
   readme=null           a README path: also write its ``throughput`` block
+  reuse=[]              device counts whose worker JSON already in OUT is reused, not rerun
+                        (to finish a run whose other worker failed; the command records it)
 
 Writes OUT/benchmarks.json (every measurement), OUT/benchmarks.md (tables with the machine,
-versions and command) and OUT/steps_per_s.png (steps/s against batch size). See
+versions and command) and OUT/steps_per_s.png (steps/s against batch size).
+``python -m benchmarks.run render [OUT]`` redraws the Markdown and plot from the JSON;
+``python -m benchmarks.run readme README.md [MD]`` writes the README's block from the
+Markdown. See
 benchmarks/worker.py for what each measurement is and benchmarks/NOTES.md for the findings.
 """
 
@@ -37,6 +42,7 @@ DEFAULTS: dict[str, Any] = {
     "multi_batches": [128], "brax_batches": [128], "ant_train_batches": [128],
     "devices": [1, 2],
     "physics": ["mjx", "native"], "brax": True, "out": "benchmarks/results", "readme": None,
+    "reuse": [],
 }
 GOALS = (
     ("csdac_train_vs_brax_ppo", ">= 1", 1.0),
@@ -62,7 +68,7 @@ def options(argv: list[str]) -> dict:
                          f"known: {', '.join(sorted(DEFAULTS))}")
     opts.update(given)
     for k in ("envs", "batches", "multi_batches", "brax_batches", "ant_train_batches",
-              "devices", "physics"):
+              "devices", "physics", "reuse"):
         opts[k] = _as_list(opts[k])
     return opts
 
@@ -106,6 +112,12 @@ def run_workers(opts: dict) -> list[dict]:
         os.makedirs(opts["out"], exist_ok=True)
         # each worker's JSON is kept (OUT/worker_devices_N.json)
         path = os.path.join(opts["out"], f"worker_devices_{n}.json")
+        if n in opts["reuse"]:
+            with open(path) as f:
+                res = json.load(f)
+            res.setdefault("wall_s", float("nan"))
+            results.append(res)
+            continue
         args = [f"devices={n}", f"batches=[{','.join(str(b) for b in batches)}]"]
         for k in keys:
             if k not in opts:
@@ -278,11 +290,12 @@ def plot(report: dict, path: str) -> None:
                 if r["kind"] != "brax_ppo":  # physics steps -> control steps of 5
                     val = r["physics_steps_per_s"] / 5.0
                 series.setdefault(key, []).append((r["batch"], val))
-        for key, pts in sorted(series.items()):
+        colors = plt.get_cmap("tab20").colors
+        for i, (key, pts) in enumerate(sorted(series.items())):
             pts.sort()
             ref = key.split(" ")[0] not in ("env", "rollout", "train")
             ax.plot([p[0] for p in pts], [p[1] for p in pts], "--" if ref else "-",
-                    marker="o", label=key)
+                    marker="os^vD"[i % 5], color=colors[i % len(colors)], label=key)
         ax.set_xscale("log", base=2)
         ax.set_yscale("log")
         ax.set_xlabel("batch (envs)")
@@ -297,17 +310,17 @@ def plot(report: dict, path: str) -> None:
 
 
 def readme_block(md: str) -> str:
-    """The README's ``throughput`` block: the goals and the jaxcsdac table of benchmarks.md."""
-    keep, on = [], False
+    """The README's ``throughput`` block: benchmarks.md without its title,
+    its sections as bold captions."""
+    keep: list[str] = []
     for line in md.splitlines():
-        if line.startswith("## "):
-            on = line.startswith("## Goals") or line.startswith("## References")
-            if on:
-                keep.append("**" + line[3:] + "**")
+        if line.startswith("# "):
             continue
-        if on or line.startswith("Command:") or line.startswith("Machine:"):
-            keep.append(line)
-    return "\n".join(keep).strip()
+        keep.append("**" + line[3:] + "**" if line.startswith("## ") else line)
+    text = "\n".join(keep).strip()
+    while "\n\n\n" in text:
+        text = text.replace("\n\n\n", "\n\n")
+    return text
 
 
 def write_readme(readme: str, md_path: str) -> None:
@@ -325,6 +338,14 @@ def main(argv: list[str]) -> int:
     if argv and argv[0] == "readme":  # python -m benchmarks.run readme README.md [MD]
         md = argv[2] if len(argv) > 2 else os.path.join(DEFAULTS["out"], "benchmarks.md")
         write_readme(argv[1] if len(argv) > 1 else "README.md", md)
+        return 0
+    if argv and argv[0] == "render":  # python -m benchmarks.run render [OUT]: md + png again
+        out = argv[1] if len(argv) > 1 else DEFAULTS["out"]
+        with open(os.path.join(out, "benchmarks.json")) as f:
+            report = json.load(f)
+        with open(os.path.join(out, "benchmarks.md"), "w") as f:
+            f.write(markdown(report))
+        plot(report, os.path.join(out, "steps_per_s.png"))
         return 0
     opts = options(argv)
     t0 = time.perf_counter()

@@ -106,7 +106,8 @@ def _shard(tree, devices: int):
     """(B, ...) -> (devices, B / devices, ...)."""
     import jax
 
-    return jax.tree.map(lambda x: x.reshape((devices, -1) + x.shape[1:]), tree)
+    return jax.tree.map(  # no -1: mjx.Data holds empty (B, 0) leaves
+        lambda x: x.reshape((devices, x.shape[0] // devices) + x.shape[1:]), tree)
 
 
 def _keys(seed: int, devices: int):
