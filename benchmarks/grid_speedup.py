@@ -4,7 +4,7 @@ against the same G points run one after another, and the vmapped grid sharded ov
 once, at start).
 
     python -m benchmarks.grid_speedup [points=16] [iterations=4] [devices=[1,2]] [env=cartpole]
-                                      [KEY=VALUE: train config keys, e.g. num_envs=64]
+                                      [results=DIR] [KEY=VALUE: train config keys, e.g. num_envs=64]
 
 Writes benchmarks/results/grid_speedup.json and .md. Timings: every program is warmed up
 twice first (the second call must not recompile; it is checked), then timed over
@@ -146,6 +146,7 @@ def main(argv: list[str], results_dir: str = RESULTS) -> int:
     iterations = int(args.pop("iterations", 4))
     repeats = int(args.pop("repeats", 2))
     child = args.pop("child", False)
+    results_dir = str(args.pop("results", results_dir))
     devices = args.pop("devices", [1, 2])
     train = args  # the rest: train config keys (num_envs=64, ...)
     if child:

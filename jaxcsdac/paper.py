@@ -223,6 +223,14 @@ COLUMNS = (("updates", "updates", "{:.1f}"), ("delivered_updates", "delivered", 
            ("control_return", "control return", "{:.1f}"), ("qos_ratio", "QoS", "{:.2f}"))
 
 
+def _change(reduction: float, fewer: str, more: str) -> str:
+    """1 - new/old as words: 0.55 -> '55% fewer'; -63 -> '64x more'; -0.05 -> '5.0% more'."""
+    if reduction >= 0:
+        return f"{100 * reduction:.0f}% {fewer}"
+    ratio = 1 - reduction
+    return f"{ratio:.1f}x {more}" if ratio >= 2 else f"{100 * -reduction:.1f}% {more}"
+
+
 def markdown(results: dict) -> str:
     lines = []
     for part, title in (("cartpole", "Cart-pole"), ("ant", "Ant")):
@@ -251,13 +259,14 @@ def markdown(results: dict) -> str:
         if part == "cartpole" and "margins_vs_model_based" in res:
             mg, pp = res["margins_vs_model_based"], PAPER["cartpole"]
             lines.append(
-                f"CSDAC against the model-based design: **{100 * mg['update_reduction']:.0f}%"
-                f" fewer updates** (paper: {100 * pp['update_reduction']:.0f}%, "
-                f"{pp['csdac_updates']} vs {pp['model_based_updates']}), "
-                f"**{100 * mg['radiated_power_reduction']:.0f}% less radiated power** and "
-                f"{100 * mg['bs_power_reduction']:.1f}% less BS power (paper: "
-                f"{100 * pp['power_reduction']:.0f}% less downlink power); CSDAC failed "
-                f"episodes: {mg['csdac_failed_episodes']}.")
+                f"CSDAC against the model-based design: "
+                f"**{_change(mg['update_reduction'], 'fewer', 'more')} updates** (paper: "
+                f"{100 * pp['update_reduction']:.0f}% fewer, {pp['csdac_updates']} vs "
+                f"{pp['model_based_updates']}), "
+                f"**{_change(mg['radiated_power_reduction'], 'less', 'more')} radiated "
+                f"power** and {_change(mg['bs_power_reduction'], 'less', 'more')} BS power "
+                f"(paper: {100 * pp['power_reduction']:.0f}% less downlink power); CSDAC "
+                f"failed episodes: {mg['csdac_failed_episodes']}.")
             lines.append("")
         if part == "ant":
             lines.append("Paper: CSDAC about zero violations of the speed constraint; SAC "

@@ -35,6 +35,7 @@ def main(argv: list[str]) -> int:
 def grid_main(overrides: dict, grid_flat: dict) -> int:
     from jaxcsdac.train.grid import (
         GridConfig,
+        default_host_devices,
         format_grid_table,
         grid_mesh,
         grid_points,
@@ -44,7 +45,8 @@ def grid_main(overrides: dict, grid_flat: dict) -> int:
     from jaxcsdac.train.run import prepare_run_dir, resolve_config
 
     grid = GridConfig.from_flat(grid_flat)
-    request_host_devices(grid.devices)  # before JAX starts its CPU backend
+    # before JAX starts its CPU backend; 0: one host device per core (GPUs: all visible)
+    request_host_devices(grid.devices or default_host_devices(grid))
     cfg = resolve_config(overrides)
     grid_mesh(grid.devices)  # enough devices? (checked before the run folder is touched)
     cfg = dataclasses.replace(cfg, run_dir=prepare_run_dir(cfg))

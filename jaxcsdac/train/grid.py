@@ -8,8 +8,8 @@ evaluated row per point and seed, appended as batches finish, so a resumed grid 
 ``grid.csv`` (mean and std over seeds per weight triple), ``pareto.csv`` (Definition 2's
 non-dominated points in (updates, power) among those without failed episodes) and
 ``figures/pareto_front.png``. On CPU, host devices come from
-``--xla_force_host_platform_device_count`` (``grid.devices=N`` sets it before JAX starts);
-on several hosts the same code runs after ``jax.distributed.initialize()``.
+``--xla_force_host_platform_device_count`` (``grid.devices=N`` sets it before JAX starts; by
+default one per core); on several hosts the same code runs after ``jax.distributed.initialize()``.
 """
 
 from __future__ import annotations
@@ -464,6 +464,14 @@ def _rewrite_log(path: str, history: list[list[dict]]) -> None:
             f.writelines(json.dumps(r) + "\n" for r in rows)
     os.replace(path + ".tmp", path)
 
+
+
+def default_host_devices(grid: GridConfig) -> int:
+    """Host devices for a CPU grid when ``grid.devices=0``: one per core, but no more than a
+    batch has points (measured: 2 host devices beat 1 on this 2-core CPU, 1.28x at 256 envs
+    per point and 1.50x at 32; benchmarks/grid_speedup.py)."""
+    n = max(len(grid.mu1), 1) * max(len(grid.mu2), 1) * max(len(grid.mu3), 1) * grid.seeds
+    return max(1, min(os.cpu_count() or 1, grid.batch_size or n, n))
 
 
 def request_host_devices(devices: int) -> None:
