@@ -35,7 +35,7 @@ from jaxcsdac.envs import Weights
 from jaxcsdac.train.checkpoint import Checkpoints
 from jaxcsdac.train.config import TrainConfig
 from jaxcsdac.train.loop import Trainer, make_train
-from jaxcsdac.train.records import metrics_rows
+from jaxcsdac.train.records import MetricsLog, metrics_rows, read_metrics
 
 GRID_AXIS = "grid"
 # Per-point evaluation metrics aggregated over seeds in grid.csv.
@@ -210,18 +210,17 @@ def train_grid_batch(programs: GridPrograms, points: Sequence[GridPoint],
 # --- the run folder ---
 def _point_row(point: GridPoint, index: int, per: dict, rows: list[dict],
                episode_length: int, diverged: str | None) -> dict:
-    from jaxcsdac.evaluate import EVAL_METRICS
+    from jaxcsdac.evaluate import EVAL_METRICS, summarize
 
-    per = {k: np.asarray(v, np.float64) for k, v in per.items() if k in EVAL_METRICS}
-    full = int((per["episode_length"] >= episode_length).sum())
+    summary = summarize(per, episode_length)
     row = {"point": index, **dataclasses.asdict(point),
-           "episodes": int(len(per["episode_length"])),
-           "failed_episodes": int(len(per["episode_length"]) - full),
+           "episodes": summary["episodes"],
+           "failed_episodes": summary["episodes"] - summary["full_length_episodes"],
            "diverged": diverged,
            "final_return": rows[-1]["return"] if rows else None,
            "final_lambda": rows[-1]["lambda"] if rows else None}
     for k in EVAL_METRICS:
-        v = float(per[k].mean())
+        v = summary["mean"][k]
         row[k] = v if math.isfinite(v) else None
     return row
 
@@ -397,22 +396,17 @@ def _run_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint]
     keys, weights = point_inputs(points, programs.mesh)
     ts = programs.init(keys, weights)
     ckpt = Checkpoints(os.path.join(batch_dir, "checkpoints"), keep=cfg.keep_checkpoints)
-    log_path = os.path.join(batch_dir, "metrics.jsonl")
-    history: list[list[dict]] = [[] for _ in points]
+    log = MetricsLog(batch_dir, tensorboard=False)  # rows of every slot, "slot" field
+    step = 0
     if ckpt.steps():
         step, restored, _ = ckpt.restore_latest(ts)
         ts = jax.device_put(restored, NamedSharding(programs.mesh, PartitionSpec(GRID_AXIS)))
-        with open(log_path) as f:
-            for line in f:
-                try:
-                    r = json.loads(line)
-                except json.JSONDecodeError:
-                    break
-                if r["iteration"] <= step:
-                    history[r["slot"]].append(r)
         bar.update(len(idx) * step * cfg.steps_per_iteration)
+    log.truncate(step)  # rows past the restored state (or a killed first chunk's) go
+    history: list[list[dict]] = [[] for _ in points]
+    for r in read_metrics(batch_dir) if os.path.exists(log.path) else []:
+        history[r["slot"]].append(r)
     done_iters = int(np.asarray(ts.iteration)[0])
-    _rewrite_log(log_path, history)
     chunks = 0
     while done_iters < cfg.num_iterations:
         n = min(cfg.log_every, cfg.num_iterations - done_iters)
@@ -428,8 +422,7 @@ def _run_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint]
                 r.update(slot=slot, point=idx[min(slot, len(idx) - 1)], grid_sps=sps)
             history[slot] += rows
             new += rows
-        with open(log_path, "a") as f:
-            f.writelines(json.dumps(r) + "\n" for r in new)
+        log.write(new)
         done_iters += n
         chunks += 1
         if chunks % cfg.checkpoint_every == 0 or done_iters == cfg.num_iterations:
@@ -455,15 +448,6 @@ def _run_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint]
         out.append(_point_row(points[slot], i, per_i, history[slot],
                               trainer.env.episode_length, _divergence(history[slot])))
     return out
-
-
-def _rewrite_log(path: str, history: list[list[dict]]) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path + ".tmp", "w") as f:
-        for rows in zip(*history, strict=True) if all(history) else []:
-            f.writelines(json.dumps(r) + "\n" for r in rows)
-    os.replace(path + ".tmp", path)
-
 
 
 def default_host_devices(grid: GridConfig) -> int:
