@@ -20,6 +20,8 @@ import subprocess
 import sys
 import time
 
+from benchmarks.worker import _memory, _rss_mb
+
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 
 
@@ -69,10 +71,9 @@ def measure(env: str, points: int, iterations: int, sequential: bool, repeats: i
     out = {"env": env, "points": points, "iterations": iterations,
            "num_envs": cfg.num_envs, "unroll_length": cfg.unroll_length,
            "devices": mesh.devices.size, "grid_compile_s": compile_s}
-    mem = run.lower(state0).compile().memory_analysis()
-    if mem is not None:  # XLA's own accounting of the grid program's buffers
-        out["program_bytes"] = int(mem.temp_size_in_bytes + mem.argument_size_in_bytes
-                                   + mem.output_size_in_bytes)
+    mem = _memory(run.lower(state0).compile())  # XLA's own accounting of the buffers
+    if mem:
+        out["program_bytes"] = int(sum(mem.values()) * 2**20)
         out["program_bytes_per_point"] = out["program_bytes"] / points
     out["vmapped_s"] = _timed(lambda: run(state0), repeats)
     out["vmapped_cache_size"] = run._cache_size()
@@ -92,9 +93,7 @@ def measure(env: str, points: int, iterations: int, sequential: bool, repeats: i
         out["sequential_cache_size"] = run1._cache_size()
         out["sequential_steps_per_s"] = steps / out["sequential_s"]
         out["vmapped_over_sequential"] = out["sequential_s"] / out["vmapped_s"]
-    import resource
-
-    out["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    out["peak_rss_bytes"] = _rss_mb() * 2**20
     return out
 
 
