@@ -61,24 +61,28 @@ def episode_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int
         k_reset, k_run = jax.random.split(k)
         state = env.reset(k_reset, weights)
 
-        def body(carry, kk):
-            state, alive, sums = carry
+        def body(carry, xs):
+            state, alive, sums, last = carry
+            kk, t = xs
             nxt = env.step(state, policy(state, kk))
             inc = episode_increments(nxt)
             sums = jax.tree.map(lambda s, v: s + alive * v, sums, inc)
             info = nxt.info
+            last = jnp.where((alive > 0) & (info.constraint > 0), t, last)
             trace = {"alive": alive, "plant_obs": nxt.info.final_base_obs[: env.plant.obs_size],
                      "u_applied": info.u_applied, "beta": info.beta,
                      "delivered": info.delivered, "tx_power": info.tx_power,
                      "total_power": info.total_power, "constraint": info.constraint,
                      "qos": info.qos}
             alive = alive * (1.0 - nxt.done)
-            return (nxt, alive, sums), trace
+            return (nxt, alive, sums, last), trace
 
         sums = {f: jnp.float32(0.0) for f in EPISODE_FIELDS}
-        (_, _, sums), trace = jax.lax.scan(body, (state, jnp.float32(1.0), sums),
-                                           jax.random.split(k_run, steps))
-        return episode_summary(sums), trace
+        init = (state, jnp.float32(1.0), sums, jnp.int32(-1))
+        (_, _, sums, last), trace = jax.lax.scan(
+            body, init, (jax.random.split(k_run, steps), jnp.arange(steps, dtype=jnp.int32)))
+        # the last step (0-based) with C > 0, -1 if none: transient or persistent violations
+        return {**episode_summary(sums), "last_violation_step": last}, trace
 
     return jax.vmap(one)(jax.random.split(key, episodes))
 
@@ -103,8 +107,17 @@ def summarize(per_episode: dict, episode_length: int) -> dict:
                            if updates.sum() > 0 else None),
         "episodes_all_delivered": int(delivered_all.sum()),
         "min_episode_delivery_ratio": float(ratio.min()),
+        # the latest step of any test episode with C > 0 (None: no violation at all)
+        "last_violation_step": _last_violation(per_episode),
         "per_episode": rows,
     }
+
+
+def _last_violation(per_episode: dict) -> int | None:
+    if "last_violation_step" not in per_episode:  # a policy evaluated elsewhere
+        return None
+    last = int(np.max(np.asarray(per_episode["last_violation_step"])))
+    return last if last >= 0 else None
 
 
 def format_table(summary: dict, title: str = "") -> str:

@@ -49,6 +49,7 @@ class PaperConfig:
     sigma: float = 0.2  # the event trigger's threshold of the model-based baseline
     parts: tuple[str, ...] = PARTS
     readme: str | None = None
+    block: str = "paper"  # the README block (``results:BLOCK``) and docs/ figure prefix
     resume: bool = False
     # Train-config overrides for every training (``train.num_envs=64``): e.g. a faster run.
     train: dict = dataclasses.field(default_factory=dict)
@@ -60,6 +61,9 @@ class PaperConfig:
             check_positive_int(k, getattr(self, k))
         check_range("sigma", self.sigma, 0.0, None, low_open=True)
         check_type("resume", self.resume, bool)
+        check_type("block", self.block, str)
+        if not self.block or not all(c.isalnum() or c in "-_" for c in self.block):
+            raise ConfigError(f"block: expected letters, digits, '-' or '_', got {self.block!r}")
         if self.readme is not None:
             check_type("readme", self.readme, str)
         for k in ("env", "run_dir", "resume", "total_env_steps", "eval_episodes"):
@@ -185,6 +189,7 @@ def run_cartpole(cfg: PaperConfig) -> dict:
 def run_ant(cfg: PaperConfig) -> dict:
     from jaxcsdac.baselines.sac import SACConfig, evaluate_sac, train_sac
     from jaxcsdac.envs import make_env
+    from jaxcsdac.train.run import resolve_config
 
     res = {}
     common = {"env": "ant", "total_env_steps": cfg.ant_steps}
@@ -192,7 +197,8 @@ def run_ant(cfg: PaperConfig) -> dict:
     _point_figures(csdac_dir)
     res["csdac_lambda0"], _ = _train_seeds(cfg, "ant-lambda0", {**common, "lyapunov": False},
                                            cfg.ant_seeds)
-    env = make_env("ant")
+    # SAC sees the env the CSDAC runs saw (``train.speed_limit=...`` included).
+    env = make_env("ant", **resolve_config({"env": "ant", **cfg.train}).env_kwargs)
     summaries, walls = [], []
     for s in range(cfg.sac_seeds):
         run_dir = os.path.join(cfg.out, f"ant-sac-seed{s}")
@@ -206,6 +212,7 @@ def run_ant(cfg: PaperConfig) -> dict:
         walls.append(metrics["sac/wall_s"])
         summaries.append(evaluate_sac(env, make_policy, params, cfg.episodes,
                                       run_dir=run_dir))
+    res["speed_limit"] = float(env.plant.cfg.speed_limit)
     res["sac"] = _from_summary(summaries)
     res["sac"]["env_steps_per_seed"] = cfg.sac_steps
     res["sac"]["train_wall_s"] = float(sum(walls)) if walls else None
@@ -237,6 +244,8 @@ def markdown(results: dict) -> str:
         if part not in results:
             continue
         res = results[part]
+        if "speed_limit" in res:
+            title += f", speed limit {res['speed_limit']:g} m/s"
         lines += [f"**{title}** (per 300-step test episode; mean ± std over training "
                   "seeds, or over test episodes where the budget says so)", "",
                   "| method | " + " | ".join(c[1] for c in COLUMNS) +
@@ -275,6 +284,9 @@ def markdown(results: dict) -> str:
     return "\n".join(lines).rstrip()
 
 
+FIGURES = ("cartpole_methods.png", "ant_methods.png", "ant_learning_curves.png")
+
+
 def figures(results: dict, out: str) -> None:
     import matplotlib
 
@@ -303,13 +315,12 @@ def figures(results: dict, out: str) -> None:
         fig.savefig(os.path.join(figs, f"{part}_methods.png"), dpi=110)
         plt.close(fig)
     if "ant" in results:
+        from jaxcsdac.train.grid import point_metrics
+
         curves = {}
         for label, name in (("CSDAC", "ant-csdac"), ("lambda = 0", "ant-lambda0")):
-            path = os.path.join(out, name, "batches", "0000", "metrics.jsonl")
-            if os.path.exists(path):
-                with open(path) as f:
-                    rows = [json.loads(line) for line in f]
-                curves[label] = [r for r in rows if r["slot"] == 0]
+            if os.path.exists(os.path.join(out, name, "timing.json")):
+                curves[label] = point_metrics(os.path.join(out, name), 0)
         if curves:
             plots.compare_curves(curves, os.path.join(figs, "ant_learning_curves.png"),
                                  keys=["return", "violations", "episode_length", "lambda"])
@@ -344,12 +355,19 @@ def run_paper(cfg: PaperConfig) -> dict:
         f.write(md + "\n")
     figures(results, cfg.out)
     if cfg.readme:
+        import shutil
+
         from jaxcsdac.report import replace_block
 
         with open(cfg.readme) as f:
             text = f.read()
         with open(cfg.readme, "w") as f:
-            f.write(replace_block(text, "paper", md))
+            f.write(replace_block(text, cfg.block, md))
+        docs = os.path.join(os.path.dirname(os.path.abspath(cfg.readme)), "docs")
+        for name in FIGURES:  # the figures the README shows, as docs/BLOCK_NAME.png
+            src = os.path.join(cfg.out, "figures", name)
+            if os.path.isdir(docs) and os.path.exists(src):
+                shutil.copy(src, os.path.join(docs, f"{cfg.block}_{name}"))
     return results
 
 

@@ -5,7 +5,9 @@ come from the command shown beside them, never typed by hand.
 ``<!-- BEGIN results:NAME -->`` and ``<!-- END results:NAME -->`` with SOURCE's table (a run
 folder's eval.json, a grid run folder's grid.csv, or a benchmark's Markdown file);
 ``python -m jaxcsdac.report compare OUT.png LABEL=RUN_DIR ...`` draws their learning curves
-side by side; ``python -m jaxcsdac.report keys README.md`` writes the table of config keys.
+side by side; ``python -m jaxcsdac.report table README.md NAME LABEL=RUN_DIR ...`` writes one
+row per run (single or grid) into block NAME; ``python -m jaxcsdac.report keys README.md``
+writes the table of config keys.
 """
 
 from __future__ import annotations
@@ -128,6 +130,94 @@ def grid_markdown(run_dir: str, readme_dir: str) -> str:
     return "\n".join(lines)
 
 
+# Keys that say where and how a run ran, not what it trained: left out of "overrides".
+_NOT_OVERRIDES = {"run_dir", "resume", "progress", "eval_episodes", "total_env_steps", "seed",
+                  "log_every", "checkpoint_every", "keep_checkpoints"}
+
+
+def run_overrides(run_dir: str) -> dict:
+    """The config keys a run set away from its env's defaults (what makes it different)."""
+    import yaml
+
+    from jaxcsdac.train.run import resolve_config
+
+    with open(os.path.join(run_dir, "config.yaml")) as f:
+        saved = yaml.safe_load(f)
+    default = resolve_config({"env": saved["env"]}).to_flat()
+    return {k: v for k, v in saved.items()
+            if k not in _NOT_OVERRIDES and default.get(k) != v}
+
+
+def run_row(run_dir: str) -> dict:
+    """One run's test metrics: a grid folder's mean ± std over its seeds (one weight triple),
+    or a single run's mean ± std over its test episodes; with the final training lambda."""
+    from jaxcsdac.train.records import read_metrics
+    from jaxcsdac.train.run import load_config
+
+    metrics = (*EVAL_METRICS, "final_lambda")
+    points = os.path.join(run_dir, "grid_points.jsonl")
+    if os.path.exists(points):
+        with open(points) as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+        if len({(r["mu1"], r["mu2"], r["mu3"]) for r in rows}) != 1:
+            raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
+                             "use `report README.md NAME RUN_DIR` for its table")
+        vals = {k: [r[k] for r in rows] for k in metrics}
+        row = {k: (_mean(v), _std(v)) for k, v in vals.items()}
+        row["last_violation"] = _latest([r.get("last_violation_step", "n/a") for r in rows])
+        row.update(seeds=len(rows), over="seeds",
+                   failed=sum(r["failed_episodes"] for r in rows),
+                   episodes=sum(r["episodes"] for r in rows))
+    else:
+        with open(os.path.join(run_dir, "eval.json")) as f:
+            ev = json.load(f)
+        row = {k: (ev["mean"][k], ev["std"][k]) for k in EVAL_METRICS}
+        row["final_lambda"] = (read_metrics(run_dir)[-1]["lambda"], 0.0)
+        row["last_violation"] = _latest([ev.get("last_violation_step", "n/a")])
+        row.update(seeds=1, over="episodes", failed=ev["episodes"] - ev["full_length_episodes"],
+                   episodes=ev["episodes"])
+    tcfg = load_config(run_dir)
+    row["steps"] = tcfg.num_iterations * tcfg.steps_per_iteration
+    row["overrides"] = run_overrides(run_dir)
+    return row
+
+
+def _latest(steps: list) -> str:
+    """The latest violation step over seeds: 'none' if no violation, 'n/a' if not recorded."""
+    if "n/a" in steps:
+        return "n/a"
+    seen = [x for x in steps if x is not None]
+    return str(max(seen)) if seen else "none"
+
+
+def _mean(v):
+    return sum(v) / len(v)
+
+
+def _std(v):
+    m = _mean(v)
+    return (sum((x - m) ** 2 for x in v) / len(v)) ** 0.5
+
+
+def runs_table_markdown(runs: dict[str, str]) -> str:
+    """{label: run_dir} -> a Markdown table, one row per run."""
+    cols = (("updates", "{:.1f}"), ("violations", "{:.1f}"), ("episode_length", "{:.0f}"),
+            ("control_return", "{:.1f}"), ("final_lambda", "{:.3g}"))
+    lines = ["| run | overrides | env steps x seeds | " + " | ".join(c for c, _ in cols)
+             + " | last violation step | failed episodes |", "|---" * (len(cols) + 5) + "|"]
+    for label, run_dir in runs.items():
+        r = run_row(run_dir)
+        over = " ".join(f"`{k}={json.dumps(v)}`" for k, v in sorted(r["overrides"].items()))
+        cells = [f"{fmt.format(r[k][0])} ± {fmt.format(r[k][1])}" for k, fmt in cols]
+        lines.append(f"| {label} | {over or '(defaults)'} | {r['steps']:,} x {r['seeds']} | "
+                     + " | ".join(cells) + f" | {r['last_violation']} | "
+                     f"{r['failed']}/{r['episodes']} |")
+    lines += ["", "± over training seeds (each the mean of its test episodes), or over test "
+              "episodes for a single seed; `final_lambda`: the last training iteration's; "
+              "last violation step: the latest step (0-based) of any test episode with C > 0."]
+    return "\n".join(lines)
+
+
 def replace_block(text: str, name: str, body: str) -> str:
     begin, end = f"<!-- BEGIN results:{name} -->", f"<!-- END results:{name} -->"
     if begin not in text or end not in text:
@@ -140,10 +230,21 @@ def replace_block(text: str, name: str, body: str) -> str:
 def main(argv: list[str]) -> int:
     if argv and argv[0] == "compare" and len(argv) >= 3:
         from jaxcsdac.plots import compare_curves
+        from jaxcsdac.train.grid import point_metrics
         from jaxcsdac.train.records import read_metrics
 
-        runs = dict(a.split("=", 1) for a in argv[2:])
-        compare_curves({k: read_metrics(v) for k, v in runs.items()}, argv[1])
+        runs = dict(a.split("=", 1) for a in argv[2:])  # a grid folder: its first point
+        compare_curves({k: point_metrics(v) if os.path.exists(os.path.join(v, "grid.yaml"))
+                        else read_metrics(v) for k, v in runs.items()}, argv[1])
+        return 0
+    if argv and argv[0] == "table" and len(argv) >= 4:
+        readme, name = argv[1], argv[2]
+        runs = dict(a.split("=", 1) for a in argv[3:])
+        body = runs_table_markdown(runs)
+        with open(readme) as f:
+            text = f.read()
+        with open(readme, "w") as f:
+            f.write(replace_block(text, name, body))
         return 0
     if argv and argv[0] == "keys" and len(argv) == 2:
         with open(argv[1]) as f:
@@ -153,7 +254,8 @@ def main(argv: list[str]) -> int:
         return 0
     if len(argv) != 3:
         print("usage: python -m jaxcsdac.report README.md NAME RUN_DIR | keys README.md | "
-              "compare OUT.png LABEL=RUN_DIR ...", file=sys.stderr)
+              "compare OUT.png LABEL=RUN_DIR ... | table README.md NAME LABEL=RUN_DIR ...",
+              file=sys.stderr)
         return 2
     readme, name, source = argv
     if source.endswith(".md"):  # a table a benchmark wrote

@@ -17,6 +17,7 @@ TINY_TRAIN = {"num_envs": 16, "unroll_length": 16, "update_epochs": 2, "num_mini
 def test_paper_cartpole_tiny(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text("x\n<!-- BEGIN results:paper -->\nold\n<!-- END results:paper -->\ny\n")
+    (tmp_path / "docs").mkdir()
     cfg = PaperConfig(out=str(tmp_path / "paper"), seeds=2, episodes=3,
                       cartpole_steps=16 * 16 * 2, parts=("cartpole",), readme=str(readme),
                       train=TINY_TRAIN)
@@ -36,12 +37,16 @@ def test_paper_cartpole_tiny(tmp_path):
     for fig in ("figures/cartpole_methods.png", "cartpole-csdac/figures/state_response.png",
                 "cartpole-model-based/figures/state_response.png"):
         assert os.path.exists(tmp_path / "paper" / fig), fig
+    # the README's figure, copied beside it under the block's name
+    assert os.path.exists(tmp_path / "docs" / "paper_cartpole_methods.png")
+    assert not os.path.exists(tmp_path / "docs" / "paper_ant_learning_curves.png")
 
 
 @pytest.mark.parametrize("argv, needle", [
     (["seeds=0"], "seeds"), (["parts=[cartpole,car]"], "unknown part"),
     (["sigma=-1"], "sigma"), (["speed=2"], "unknown paper key"),
-    (["train.num_envs=0"], "num_envs"), (["train.total_env_steps=5"], "set by the paper"),
+    (["train.num_envs=0"], "num_envs"), (["block=a/b"], "block"),
+    (["train.speed_limit=-1"], "speed_limit"), (["train.total_env_steps=5"], "set by the paper"),
 ])
 def test_paper_bad_input_is_one_line(argv, needle, capsys, tmp_path):
     code = run_cli(main, [f"out={tmp_path / 'p'}", *argv])
@@ -53,10 +58,11 @@ def test_markdown_reports_ant_rows():
     e = {k: {"mean": 1.0, "std": 0.5, "n": 2} for k in (
         "updates", "delivered_updates", "mean_power_w", "mean_bs_power_w", "violations",
         "episode_length", "control_return", "network_return", "qos_ratio")}
-    ant = {"csdac": {**e, "over": "training seeds", "failed_episodes": 0,
+    ant = {"speed_limit": 0.5, "csdac": {**e, "over": "training seeds", "failed_episodes": 0,
                      "test_episodes": 100, "env_steps_per_seed": 1000},
            "sac": {**e, "over": "test episodes", "failed_episodes": 3, "test_episodes": 50,
                    "env_steps_per_seed": 500}}
     md = markdown({"ant": ant})
     assert "| CSDAC |" in md and "| SAC (Brax) |" in md and "3/50" in md
     assert "1 seed (± over episodes)" in md
+    assert "**Ant, speed limit 0.5 m/s**" in md

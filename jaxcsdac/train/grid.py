@@ -218,7 +218,8 @@ def _point_row(point: GridPoint, index: int, per: dict, rows: list[dict],
            "failed_episodes": summary["episodes"] - summary["full_length_episodes"],
            "diverged": diverged,
            "final_return": rows[-1]["return"] if rows else None,
-           "final_lambda": rows[-1]["lambda"] if rows else None}
+           "final_lambda": rows[-1]["lambda"] if rows else None,
+           "last_violation_step": summary["last_violation_step"]}
     for k in EVAL_METRICS:
         v = summary["mean"][k]
         row[k] = v if math.isfinite(v) else None
@@ -486,6 +487,17 @@ def format_grid_table(grid_rows: list[dict], front: list[dict], run_dir: str = "
 __all__ = ["GridConfig", "GridPoint", "format_grid_table", "grid_points", "grid_run",
            "pareto_mask", "pareto_rows", "request_host_devices", "split_grid_overrides",
            "train_grid_batch"]
+
+
+def point_metrics(run_dir: str, point: int = 0) -> list[dict]:
+    """The training metrics rows of one grid point (its batch's log, its slot)."""
+    from jaxcsdac.train.records import read_metrics
+
+    with open(os.path.join(run_dir, "timing.json")) as f:
+        batch = json.load(f)["batch_size"]
+    b, slot = divmod(point, batch)
+    return [r for r in read_metrics(os.path.join(run_dir, "batches", f"{b:04d}"))
+            if r["slot"] == slot]
 
 
 def load_grid_point(run_dir: str, point: int):

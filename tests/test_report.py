@@ -1,0 +1,76 @@
+"""``report table``: one row per run folder (single or grid), from the files a run leaves."""
+
+import json
+
+import pytest
+
+from jaxcsdac.evaluate import EVAL_METRICS
+from jaxcsdac.report import main, run_overrides, run_row
+from jaxcsdac.train.run import resolve_config, save_config
+
+
+def single_run(path, overrides, episode_lengths, final_lambda):
+    path.mkdir()
+    save_config(resolve_config({"env": "cartpole", "run_dir": str(path), **overrides}),
+                str(path))
+    n = len(episode_lengths)
+    mean = {k: 1.0 for k in EVAL_METRICS}
+    mean["episode_length"] = sum(episode_lengths) / n
+    std = {k: 0.0 for k in EVAL_METRICS}
+    (path / "eval.json").write_text(json.dumps({
+        "episodes": n, "mean": mean, "std": std, "last_violation_step": None,
+        "full_length_episodes": sum(x == 300 for x in episode_lengths)}))
+    (path / "metrics.jsonl").write_text(
+        json.dumps({"iteration": 0, "lambda": 5.0}) + "\n"
+        + json.dumps({"iteration": 1, "lambda": final_lambda}) + "\n")
+    return str(path)
+
+
+def grid_folder(path, overrides, points):
+    path.mkdir()
+    save_config(resolve_config({"env": "cartpole", "run_dir": str(path), **overrides}),
+                str(path))
+    with open(path / "grid_points.jsonl", "w") as f:
+        for i, p in enumerate(points):
+            row = {"point": i, "mu1": 0.3, "mu2": 100.0, "mu3": 1.0, "seed": i, "episodes": 10,
+                   **{k: 0.0 for k in EVAL_METRICS}, **p}
+            f.write(json.dumps(row) + "\n")
+    return str(path)
+
+
+def test_overrides_are_the_keys_away_from_the_env_defaults(tmp_path):
+    run = single_run(tmp_path / "a", {"lyapunov": False, "seed": 3, "mu1": 0.5},
+                     [300, 300], 0.0)
+    assert run_overrides(run) == {"lyapunov": False, "mu1": 0.5}  # seed: not what it trained
+
+
+def test_rows_single_and_grid(tmp_path):
+    one = single_run(tmp_path / "one", {}, [300, 100, 300, 300], 2.5)
+    r = run_row(one)
+    assert r["episode_length"] == (250.0, 0.0) and r["final_lambda"] == (2.5, 0.0)
+    assert (r["failed"], r["episodes"], r["seeds"]) == (1, 4, 1)
+    grid = grid_folder(tmp_path / "g", {"periodic": True}, [
+        {"violations": 2.0, "final_lambda": 1.0, "failed_episodes": 0,
+         "last_violation_step": 17},
+        {"violations": 6.0, "final_lambda": 3.0, "failed_episodes": 4,
+         "last_violation_step": None}])
+    g = run_row(grid)
+    assert g["violations"] == (4.0, 2.0) and g["final_lambda"] == (2.0, 1.0)
+    assert (g["failed"], g["episodes"], g["seeds"]) == (4, 20, 2)
+    assert (r["last_violation"], g["last_violation"]) == ("none", "17")
+
+    readme = tmp_path / "README.md"
+    readme.write_text("a\n<!-- BEGIN results:t -->\nold\n<!-- END results:t -->\nb\n")
+    assert main(["table", str(readme), "t", f"single={one}", f"grid={grid}"]) == 0
+    text = readme.read_text()
+    assert "old" not in text
+    assert "| single | (defaults) |" in text and "| grid | `periodic=true` |" in text
+    assert "4.0 ± 2.0" in text and "4/20" in text
+
+
+def test_a_grid_of_several_weights_is_refused(tmp_path):
+    grid = grid_folder(tmp_path / "g", {}, [{"failed_episodes": 0, "final_lambda": 1.0},
+                                            {"failed_episodes": 0, "final_lambda": 1.0,
+                                             "mu1": 0.9}])
+    with pytest.raises(SystemExit, match="several weight triples"):
+        run_row(grid)
