@@ -31,11 +31,8 @@ class AgentConfig:
     alpha3: float = 0.1
     rho: float = 0.0
     lyapunov: bool = True  # false: lambda fixed at 0 (the unconstrained ablation)
-    # "cost": C(s,a); "discounted": C + gamma_l Gamma_C' (LAC); "absorbing": discounted, with
-    # a terminal state kept forever at max(C, lyapunov_failure_cost)
-    lyapunov_target: str = "cost"
+    lyapunov_target: str = "cost"  # "cost": C(s,a); "discounted": C + gamma_l Gamma_C'
     lyapunov_discount: float = 0.99
-    lyapunov_failure_cost: float = 0.0
     lambda_init: float = 1.0
     lambda_lr: float = 0.05
     lambda_max: float = 100.0
@@ -201,21 +198,11 @@ class CSDACAgent:
         gamma_next = self.expected_lyapunov(params, frozen, mb.next_obs0, mb.u_applied, key)
         gamma_now = nets.lyapunov_critic.apply(params["gamma_c"], mb.obs0, mb.beta,
                                                mb.u_applied)
-        if cfg.lyapunov_target == "absorbing":
-            # A terminated plant stays failed: its Gamma is the discounted sum of its cost
-            # forever, not the critic's extrapolation to a state it never trains on.
-            gamma_next = jnp.where(mb.terminated > 0,
-                                   lyapunov.absorbing_value(mb.constraint,
-                                                            cfg.lyapunov_failure_cost,
-                                                            cfg.lyapunov_discount),
-                                   gamma_next)
         in_now = (mb.constraint >= cfg.rho).astype(jnp.float32)
         in_next = (jax.lax.stop_gradient(gamma_next) >= cfg.rho).astype(jnp.float32)
         if cfg.lyapunov_target == "discounted":
             target = mb.constraint + cfg.lyapunov_discount * (1.0 - mb.terminated) * (
                 jax.lax.stop_gradient(gamma_next))
-        elif cfg.lyapunov_target == "absorbing":
-            target = mb.constraint + cfg.lyapunov_discount * jax.lax.stop_gradient(gamma_next)
         else:
             target = mb.constraint
         loss_gamma = lyapunov.lyapunov_loss(gamma_now, target, mb.replay * in_now)

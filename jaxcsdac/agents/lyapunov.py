@@ -27,12 +27,6 @@ def replay_mask(in_lambda: jax.Array, episode_ends: jax.Array) -> jax.Array:
     return mask
 
 
-def absorbing_value(c_terminal: jax.Array, failure_cost: float, discount: float) -> jax.Array:
-    """Gamma_C of a terminal state that keeps its cost forever: max(C, failure_cost) summed
-    with discount gamma_l < 1, i.e. max(C, failure_cost) / (1 - gamma_l)."""
-    return jnp.maximum(c_terminal, failure_cost) / (1.0 - discount)
-
-
 def lyapunov_loss(gamma_sa: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
     """L(upsilon) = mean over Lambda of 1/2 (Gamma_C(s, a) - C(s, a))^2."""
     err = gamma_sa - jax.lax.stop_gradient(target)

@@ -130,9 +130,8 @@ register_specs(AgentConfig, {
     "value_loss": Spec(choices=("abs", "squared")),
     "alpha3": Spec(ge=0.0),
     "rho": Spec(ge=0.0),
-    "lyapunov_target": Spec(choices=("cost", "discounted", "absorbing")),
+    "lyapunov_target": Spec(choices=("cost", "discounted")),
     "lyapunov_discount": Spec(ge=0.0, le=1.0),
-    "lyapunov_failure_cost": Spec(ge=0.0),
     "lambda_init": Spec(gt=0.0, relation=("<=", "lambda_max")),
     "lambda_lr": Spec(gt=0.0),
     "lambda_max": Spec(gt=0.0),
@@ -142,6 +141,3 @@ register_specs(AgentConfig, {
 
 def validate_agent(cfg: AgentConfig) -> None:
     check_fields(cfg)
-    if cfg.lyapunov_target == "absorbing" and cfg.lyapunov_discount >= 1.0:
-        raise ConfigError("lyapunov_discount: must be < 1 with lyapunov_target=absorbing "
-                          f"(a terminal state's cost summed forever), got {cfg.lyapunov_discount}")

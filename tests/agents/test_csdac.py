@@ -105,32 +105,3 @@ def test_unassigned_subcarriers_do_not_count_in_power_log_prob(agent):
     dec = jax.vmap(agent.act, in_axes=(None, None, None, 0))(params, o0, o1, keys)
     none = (dec.assign == SIZES.num_users).all(-1)
     assert bool(jnp.all(jnp.where(none, dec.logp_l1 == 0.0, True)))
-
-
-def test_absorbing_target_terminal_states():
-    """A terminated sample's Gamma' is max(C, failure cost) / (1 - gamma_l): Gamma_C regresses
-    on C + gamma_l of it, and the stability term sends no gradient through a' there."""
-    cfg = AgentConfig(hidden=(16,), lyapunov_target="absorbing", lyapunov_discount=0.9,
-                      lyapunov_failure_cost=2.0)
-    agent = CSDACAgent(SIZES, cfg)
-    params = jax.tree.map(lambda x: x * 3.0, agent.init(jax.random.PRNGKey(0)))
-    mb = make_batch(agent, params).replace(terminated=jnp.ones(64))
-    key = jax.random.PRNGKey(1)
-    c = np.asarray(mb.constraint)
-    absorbing = np.maximum(c, 2.0) / 0.1
-    _, diag = agent.loss(params, jnp.float32(0.0), mb, key)
-    gamma_now = agent.nets.lyapunov_critic.apply(params["gamma_c"], mb.obs0, mb.beta,
-                                                 mb.u_applied)
-    want = np.mean(0.5 * (np.asarray(gamma_now) - (c + 0.9 * absorbing)) ** 2)
-    np.testing.assert_allclose(float(diag["loss_gamma_c"]), want, rtol=1e-5)
-    want_delta = np.mean(absorbing - (np.asarray(gamma_now) - cfg.alpha3 * c))
-    np.testing.assert_allclose(float(diag["delta"]), want_delta, rtol=1e-5)
-
-    def total(p, log_lam):
-        return agent.loss(p, log_lam, mb, key)[0]
-
-    g_big = jax.grad(total)(params, jnp.log(jnp.float32(10.0)))
-    g_small = jax.grad(total)(params, jnp.log(jnp.float32(1e-3)))
-    for name in ("pi_h0", "pi_l0"):  # all next states terminal: lambda reaches no actor
-        diff = jax.tree.map(lambda a, b: jnp.abs(a - b).max(), g_big[name], g_small[name])
-        assert max(float(x) for x in jax.tree.leaves(diff)) < 1e-6, name

@@ -61,11 +61,3 @@ def test_replay_mask_keeps_samples_up_to_last_lambda_step():
     ends = jnp.array([0, 0, 0, 0, 1, 0, 0, 0, 0, 0], jnp.float32)[:, None]
     got = np.asarray(lyapunov.replay_mask(in_lambda, ends))[:, 0]
     np.testing.assert_array_equal(got, [1, 1, 1, 1, 0, 1, 1, 1, 0, 0])
-
-
-def test_absorbing_value_hand_cases():
-    from jaxcsdac.agents.lyapunov import absorbing_value
-
-    v = absorbing_value(jnp.array([0.0, 0.5, 3.0]), 1.0, 0.99)
-    np.testing.assert_allclose(np.asarray(v), [100.0, 100.0, 300.0], rtol=1e-5)
-    assert float(absorbing_value(jnp.float32(0.0), 0.0, 0.5)) == 0.0

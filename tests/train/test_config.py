@@ -87,12 +87,3 @@ def test_allowed_edges_pass_as_the_table_says(env, field, spec):
         except ConfigError as e:  # only a relation between keys may refuse it
             own = str(e).startswith(f"{field.name}:")
             assert not own or (spec.relation and spec.relation[1] in str(e)), (value, str(e))
-
-
-def test_absorbing_target_needs_a_discount_below_one():
-    with pytest.raises(ConfigError, match="lyapunov_discount: must be < 1"):
-        resolve_config({"env": "cartpole", "lyapunov_target": "absorbing",
-                        "lyapunov_discount": 1.0})
-    cfg = resolve_config({"env": "cartpole", "lyapunov_target": "absorbing",
-                          "lyapunov_failure_cost": 1.0})
-    assert cfg.agent.lyapunov_failure_cost == 1.0
