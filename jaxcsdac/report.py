@@ -206,6 +206,8 @@ def runs_table_markdown(runs: dict[str, str]) -> str:
     lines = ["| run | overrides | env steps x seeds | " + " | ".join(c for c, _ in cols)
              + " | last violation step | failed episodes |", "|---" * (len(cols) + 5) + "|"]
     for label, run_dir in runs.items():
+        if not os.path.exists(os.path.join(run_dir, "config.yaml")):
+            raise SystemExit(f"error: {label}={run_dir}: not a run folder (no config.yaml)")
         r = run_row(run_dir)
         over = " ".join(f"`{k}={json.dumps(v)}`" for k, v in sorted(r["overrides"].items()))
         cells = [f"{fmt.format(r[k][0])} ± {fmt.format(r[k][1])}" for k, fmt in cols]
@@ -239,7 +241,7 @@ def main(argv: list[str]) -> int:
         return 0
     if argv and argv[0] == "table" and len(argv) >= 4:
         readme, name = argv[1], argv[2]
-        runs = dict(a.split("=", 1) for a in argv[3:])
+        runs = dict(a.rsplit("=", 1) for a in argv[3:])  # a label may hold "=", a path not
         body = runs_table_markdown(runs)
         with open(readme) as f:
             text = f.read()

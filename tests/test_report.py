@@ -61,10 +61,10 @@ def test_rows_single_and_grid(tmp_path):
 
     readme = tmp_path / "README.md"
     readme.write_text("a\n<!-- BEGIN results:t -->\nold\n<!-- END results:t -->\nb\n")
-    assert main(["table", str(readme), "t", f"single={one}", f"grid={grid}"]) == 0
+    assert main(["table", str(readme), "t", f"single={one}", f"lambda = 0={grid}"]) == 0
     text = readme.read_text()
     assert "old" not in text
-    assert "| single | (defaults) |" in text and "| grid | `periodic=true` |" in text
+    assert "| single | (defaults) |" in text and "| lambda = 0 | `periodic=true` |" in text
     assert "4.0 ± 2.0" in text and "4/20" in text
 
 
@@ -74,3 +74,8 @@ def test_a_grid_of_several_weights_is_refused(tmp_path):
                                              "mu1": 0.9}])
     with pytest.raises(SystemExit, match="several weight triples"):
         run_row(grid)
+
+
+def test_a_missing_run_folder_is_one_line(tmp_path):
+    with pytest.raises(SystemExit, match="not a run folder"):
+        main(["table", str(tmp_path / "README.md"), "t", f"x={tmp_path / 'nothing'}"])
