@@ -34,7 +34,7 @@ from jaxcsdac.config import ConfigError, check_positive_int, check_type, split_o
 from jaxcsdac.envs import Weights
 from jaxcsdac.train.checkpoint import Checkpoints
 from jaxcsdac.train.config import TrainConfig
-from jaxcsdac.train.loop import Trainer, make_train
+from jaxcsdac.train.loop import Trainer, make_train, run_chunks
 from jaxcsdac.train.records import MetricsLog, metrics_rows, read_metrics
 
 GRID_AXIS = "grid"
@@ -196,13 +196,11 @@ def train_grid_batch(programs: GridPrograms, points: Sequence[GridPoint],
     keys, weights = point_inputs(points, programs.mesh)
     ts = programs.init(keys, weights)
     total = trainer.num_iterations
-    chunk = chunk or total
-    parts, done = [], 0
-    while done < total:
-        n = min(chunk, total - done)
-        ts, m = programs.run(n)(ts)
+    chunked = run_chunks(programs.run, ts, 0, total, chunk or total)
+    parts = []
+    for state, m, _, _ in chunked:
+        ts = state
         parts.append(m)
-        done += n
     metrics = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *parts)
     return ts, metrics, programs.evaluate(ts, weights)
 
@@ -409,12 +407,8 @@ def _run_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint]
         history[r["slot"]].append(r)
     done_iters = int(np.asarray(ts.iteration)[0])
     chunks = 0
-    while done_iters < cfg.num_iterations:
-        n = min(cfg.log_every, cfg.num_iterations - done_iters)
-        t0 = time.perf_counter()
-        ts, metrics = programs.run(n)(ts)
-        jax.block_until_ready(metrics)
-        dt = time.perf_counter() - t0
+    chunked = run_chunks(programs.run, ts, done_iters, cfg.num_iterations, cfg.log_every)
+    for ts, metrics, n, dt in chunked:
         sps = len(points) * n * cfg.steps_per_iteration / dt
         new = []
         for slot in range(len(points)):

@@ -11,6 +11,8 @@ This is the one place where an env meets the agent.
 from __future__ import annotations
 
 import dataclasses
+import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -307,3 +309,17 @@ def make_train(config: TrainConfig | dict) -> Trainer:
 
 
 __all__ = ["Trainer", "TrainState", "make_train"]
+
+
+def run_chunks(run: Callable[[int], Callable], ts: Any, done: int, total: int, chunk: int):
+    """Advances ``ts`` from iteration ``done`` to ``total`` in chunks of at most ``chunk``
+    iterations; ``run(n)`` is the compiled chunk of n iterations (state -> (state, metrics)).
+    Yields (state, metrics, n, seconds) after each chunk, its metrics ready. Chunking never
+    changes the numbers (tests/train/test_loop.py); the caller logs and checkpoints."""
+    while done < total:
+        n = min(chunk, total - done)
+        t0 = time.perf_counter()
+        ts, metrics = run(n)(ts)
+        jax.block_until_ready(metrics)
+        done += n
+        yield ts, metrics, n, time.perf_counter() - t0

@@ -22,7 +22,7 @@ import yaml
 from jaxcsdac.config import ConfigError
 from jaxcsdac.train.checkpoint import Checkpoints
 from jaxcsdac.train.config import TrainConfig
-from jaxcsdac.train.loop import Trainer, TrainState, make_train
+from jaxcsdac.train.loop import Trainer, TrainState, make_train, run_chunks
 from jaxcsdac.train.records import MetricsLog, metrics_rows, read_metrics
 
 # Keys that steer a run but do not change its numbers (free to differ on resume).
@@ -160,12 +160,9 @@ def train_run(cfg: TrainConfig, progress_fn: Callable[[list[dict]], None] | None
     progress = Progress(cfg, done_iters)
     chunks = 0
     try:
-        while done_iters < cfg.num_iterations:
-            n = min(cfg.log_every, cfg.num_iterations - done_iters)
-            t0 = time.perf_counter()
-            ts, metrics = run_chunk(ts, n)
-            jax.block_until_ready(metrics)
-            dt = time.perf_counter() - t0
+        chunked = run_chunks(lambda n: lambda s: run_chunk(s, n), ts, done_iters,
+                             cfg.num_iterations, cfg.log_every)
+        for ts, metrics, n, dt in chunked:
             rows = metrics_rows(metrics)
             sps = n * cfg.steps_per_iteration / dt
             for row in rows:
