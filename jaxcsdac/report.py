@@ -209,7 +209,8 @@ def runs_table_markdown(runs: dict[str, str]) -> str:
         if not os.path.exists(os.path.join(run_dir, "config.yaml")):
             raise SystemExit(f"error: {label}={run_dir}: not a run folder (no config.yaml)")
         r = run_row(run_dir)
-        over = " ".join(f"`{k}={json.dumps(v)}`" for k, v in sorted(r["overrides"].items()))
+        over = " ".join(f"`{k}={v if isinstance(v, str) else json.dumps(v)}`"
+                        for k, v in sorted(r["overrides"].items()))  # as the CLI takes them
         cells = [f"{fmt.format(r[k][0])} ± {fmt.format(r[k][1])}" for k, fmt in cols]
         lines.append(f"| {label} | {over or '(defaults)'} | {r['steps']:,} x {r['seeds']} | "
                      + " | ".join(cells) + f" | {r['last_violation']} | "
