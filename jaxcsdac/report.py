@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import statistics
 import sys
 
 from jaxcsdac.evaluate import EVAL_METRICS
@@ -163,7 +164,7 @@ def run_row(run_dir: str) -> dict:
             raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
                              "use `report README.md NAME RUN_DIR` for its table")
         vals = {k: [r[k] for r in rows] for k in metrics}
-        row = {k: (_mean(v), _std(v)) for k, v in vals.items()}
+        row = {k: (statistics.fmean(v), statistics.pstdev(v)) for k, v in vals.items()}
         row["last_violation"] = _latest([r.get("last_violation_step", "n/a") for r in rows])
         row.update(seeds=len(rows), over="seeds",
                    failed=sum(r["failed_episodes"] for r in rows),
@@ -188,15 +189,6 @@ def _latest(steps: list) -> str:
         return "n/a"
     seen = [x for x in steps if x is not None]
     return str(max(seen)) if seen else "none"
-
-
-def _mean(v):
-    return sum(v) / len(v)
-
-
-def _std(v):
-    m = _mean(v)
-    return (sum((x - m) ** 2 for x in v) / len(v)) ** 0.5
 
 
 def runs_table_markdown(runs: dict[str, str]) -> str:

@@ -479,14 +479,12 @@ def format_grid_table(grid_rows: list[dict], front: list[dict], run_dir: str = "
 
 
 __all__ = ["GridConfig", "GridPoint", "format_grid_table", "grid_points", "grid_run",
-           "pareto_mask", "pareto_rows", "request_host_devices", "split_grid_overrides",
-           "train_grid_batch"]
+           "pareto_mask", "pareto_rows", "point_metrics", "request_host_devices",
+           "split_grid_overrides", "train_grid_batch"]
 
 
 def point_metrics(run_dir: str, point: int = 0) -> list[dict]:
     """The training metrics rows of one grid point (its batch's log, its slot)."""
-    from jaxcsdac.train.records import read_metrics
-
     with open(os.path.join(run_dir, "timing.json")) as f:
         batch = json.load(f)["batch_size"]
     b, slot = divmod(point, batch)
