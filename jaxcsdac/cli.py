@@ -45,6 +45,9 @@ def linspace(start: float, stop: float, num: int) -> list[float]:
              for i in range(1, num - 1)]
     if not all(map(math.isfinite, inner)):
         raise ValueError(f"linspace({start}, {stop}, {num}) overflows")
+    # rounding (subnormal ends: 5e-324 * 0.5 == 0) must not step outside [start, stop]
+    lo, hi = min(start, stop), max(start, stop)
+    inner = [min(max(v, lo), hi) for v in inner]
     return [float(start), *inner, float(stop)]
 
 

@@ -11,7 +11,10 @@ from hypothesis import strategies as st
 from jaxcsdac.cli import MAX_POINTS, parse_overrides
 from jaxcsdac.config import ConfigError
 
-FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomize: the same 300 examples on every run, so that CI is not a lottery; a new seed
+# is a deliberate change (hypothesis found linspace's subnormal rounding this way).
+FUZZ = settings(max_examples=300, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.too_slow])
 
 # the characters Hydra's grammar gives a meaning to, and a few it does not
 GRAMMAR = "abcxyz019_=.,:[]{}()'\"\\ $@+~-eE/*?#%\t\n\x00é"
@@ -106,6 +109,7 @@ counts = st.integers(1, 60)
 @example(1e308, -1e308, 3)
 @example(-1.7e308, 1.7e308, 5)
 @example(0.0, 1.0, 11)
+@example(5e-324, 5e-324, 3)  # found by a CI run: the middle value rounded to 0
 def test_linspace_keeps_ends_and_count(a, b, n):
     try:
         out = parse_overrides([f"x=linspace({a!r},{b!r},{n})"])["x"]
