@@ -61,27 +61,27 @@ def episode_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int
         k_reset, k_run = jax.random.split(k)
         state = env.reset(k_reset, weights)
 
-        def body(carry, xs):
-            state, alive, sums, last = carry
-            kk, t = xs
+        def body(carry, kk):
+            state, alive, sums = carry
             nxt = env.step(state, policy(state, kk))
             inc = episode_increments(nxt)
             sums = jax.tree.map(lambda s, v: s + alive * v, sums, inc)
             info = nxt.info
-            last = jnp.where((alive > 0) & (info.constraint > 0), t, last)
             trace = {"alive": alive, "plant_obs": nxt.info.final_base_obs[: env.plant.obs_size],
                      "u_applied": info.u_applied, "beta": info.beta,
                      "delivered": info.delivered, "tx_power": info.tx_power,
                      "total_power": info.total_power, "constraint": info.constraint,
                      "qos": info.qos}
             alive = alive * (1.0 - nxt.done)
-            return (nxt, alive, sums, last), trace
+            return (nxt, alive, sums), trace
 
         sums = {f: jnp.float32(0.0) for f in EPISODE_FIELDS}
-        init = (state, jnp.float32(1.0), sums, jnp.int32(-1))
-        (_, _, sums, last), trace = jax.lax.scan(
-            body, init, (jax.random.split(k_run, steps), jnp.arange(steps, dtype=jnp.int32)))
-        # the last step (0-based) with C > 0, -1 if none: transient or persistent violations
+        (_, _, sums), trace = jax.lax.scan(body, (state, jnp.float32(1.0), sums),
+                                           jax.random.split(k_run, steps))
+        # the last step (0-based) with C > 0, -1 if none: transient or persistent violations;
+        # from the trace, so that the scanned episode is the same program as without it
+        hit = (trace["constraint"] > 0) & (trace["alive"] > 0)
+        last = jnp.max(jnp.where(hit, jnp.arange(steps, dtype=jnp.int32), -1))
         return {**episode_summary(sums), "last_violation_step": last}, trace
 
     return jax.vmap(one)(jax.random.split(key, episodes))
