@@ -114,8 +114,6 @@ def summarize(per_episode: dict, episode_length: int) -> dict:
 
 
 def _last_violation(per_episode: dict) -> int | None:
-    if "last_violation_step" not in per_episode:  # a policy evaluated elsewhere
-        return None
     last = int(np.max(np.asarray(per_episode["last_violation_step"])))
     return last if last >= 0 else None
 

@@ -138,28 +138,30 @@ _NOT_OVERRIDES = {"run_dir", "resume", "progress", "eval_episodes", "total_env_s
 
 def run_overrides(run_dir: str) -> dict:
     """The config keys a run set away from its env's defaults (what makes it different)."""
-    import yaml
+    from jaxcsdac.train.run import load_config
 
+    return _overrides(load_config(run_dir))
+
+
+def _overrides(cfg) -> dict:
     from jaxcsdac.train.run import resolve_config
 
-    with open(os.path.join(run_dir, "config.yaml")) as f:
-        saved = yaml.safe_load(f)
-    default = resolve_config({"env": saved["env"]}).to_flat()
-    return {k: v for k, v in saved.items()
+    default = resolve_config({"env": cfg.env}).to_flat()
+    return {k: v for k, v in cfg.to_flat().items()
             if k not in _NOT_OVERRIDES and default.get(k) != v}
 
 
 def run_row(run_dir: str) -> dict:
     """One run's test metrics: a grid folder's mean ± std over its seeds (one weight triple),
     or a single run's mean ± std over its test episodes; with the final training lambda."""
+    from jaxcsdac.train.grid import read_point_rows
     from jaxcsdac.train.records import read_metrics
     from jaxcsdac.train.run import load_config
 
+    tcfg = load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
     metrics = (*EVAL_METRICS, "final_lambda")
-    points = os.path.join(run_dir, "grid_points.jsonl")
-    if os.path.exists(points):
-        with open(points) as f:
-            rows = [json.loads(line) for line in f if line.strip()]
+    if os.path.exists(os.path.join(run_dir, "grid_points.jsonl")):
+        rows = read_point_rows(run_dir)
         if len({(r["mu1"], r["mu2"], r["mu3"]) for r in rows}) != 1:
             raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
                              "use `report README.md NAME RUN_DIR` for its table")
@@ -177,9 +179,8 @@ def run_row(run_dir: str) -> dict:
         row["last_violation"] = _latest([ev.get("last_violation_step", "n/a")])
         row.update(seeds=1, over="episodes", failed=ev["episodes"] - ev["full_length_episodes"],
                    episodes=ev["episodes"])
-    tcfg = load_config(run_dir)
     row["steps"] = tcfg.num_iterations * tcfg.steps_per_iteration
-    row["overrides"] = run_overrides(run_dir)
+    row["overrides"] = _overrides(tcfg)
     return row
 
 
@@ -197,10 +198,13 @@ def runs_table_markdown(runs: dict[str, str]) -> str:
             ("control_return", "{:.1f}"), ("final_lambda", "{:.3g}"))
     lines = ["| run | overrides | env steps x seeds | " + " | ".join(c for c, _ in cols)
              + " | last violation step | failed episodes |", "|---" * (len(cols) + 5) + "|"]
+    from jaxcsdac.config import ConfigError
+
     for label, run_dir in runs.items():
-        if not os.path.exists(os.path.join(run_dir, "config.yaml")):
-            raise SystemExit(f"error: {label}={run_dir}: not a run folder (no config.yaml)")
-        r = run_row(run_dir)
+        try:
+            r = run_row(run_dir)
+        except ConfigError as e:
+            raise SystemExit(f"error: {label}={run_dir}: {e}") from None
         over = " ".join(f"`{k}={v if isinstance(v, str) else json.dumps(v)}`"
                         for k, v in sorted(r["overrides"].items()))  # as the CLI takes them
         cells = [f"{fmt.format(r[k][0])} ± {fmt.format(r[k][1])}" for k, fmt in cols]

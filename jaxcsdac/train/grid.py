@@ -483,11 +483,16 @@ __all__ = ["GridConfig", "GridPoint", "format_grid_table", "grid_points", "grid_
            "split_grid_overrides", "train_grid_batch"]
 
 
+def _batch_size(run_dir: str) -> int:
+    """The points per batch a grid run folder was trained with (batch b holds points
+    b * size ... (b + 1) * size - 1, point p in slot p % size)."""
+    with open(os.path.join(run_dir, "timing.json")) as f:
+        return json.load(f)["batch_size"]
+
+
 def point_metrics(run_dir: str, point: int = 0) -> list[dict]:
     """The training metrics rows of one grid point (its batch's log, its slot)."""
-    with open(os.path.join(run_dir, "timing.json")) as f:
-        batch = json.load(f)["batch_size"]
-    b, slot = divmod(point, batch)
+    b, slot = divmod(point, _batch_size(run_dir))
     return [r for r in read_metrics(os.path.join(run_dir, "batches", f"{b:04d}"))
             if r["slot"] == slot]
 
@@ -503,8 +508,7 @@ def load_grid_point(run_dir: str, point: int):
     points = grid_points(cfg, grid)
     if not 0 <= point < len(points):
         raise ConfigError(f"point: {point} is not in this grid of {len(points)} points")
-    with open(os.path.join(run_dir, "timing.json")) as f:
-        batch = json.load(f)["batch_size"]
+    batch = _batch_size(run_dir)
     trainer = make_train(cfg)
     b, slot = divmod(point, batch)
     keys = jnp.stack([jax.random.PRNGKey(0)] * batch)
