@@ -192,19 +192,51 @@ def _latest(steps: list) -> str:
     return str(max(seen)) if seen else "none"
 
 
+def labelled_runs(args: list[str]) -> dict[str, str]:
+    """LABEL=RUN_DIR arguments -> {label: run_dir}, split at the last "=" (a label may hold
+    "=", as in "lambda <= 1"; a path does not). A bare path or a repeated label: one line."""
+    runs: dict[str, str] = {}
+    for a in args:
+        label, sep, run_dir = a.rpartition("=")
+        if not sep or not label or not run_dir:
+            raise SystemExit(f"error: {a!r}: expected LABEL=RUN_DIR")
+        if label in runs:
+            raise SystemExit(f"error: label {label!r} given twice")
+        runs[label] = run_dir
+    return runs
+
+
+def _read_run(label: str, run_dir: str, read):
+    """read(run_dir), with a folder that is no run's (load_config's ConfigError) reported
+    as one line naming the argument, not as a traceback."""
+    from jaxcsdac.config import ConfigError
+
+    try:
+        return read(run_dir)
+    except ConfigError as e:
+        raise SystemExit(f"error: {label}={run_dir}: {e}") from None
+
+
+def learning_curves(run_dir: str) -> list[dict]:
+    """A run's metrics rows; a grid folder's first point."""
+    from jaxcsdac.train.grid import point_metrics
+    from jaxcsdac.train.records import read_metrics
+    from jaxcsdac.train.run import load_config
+
+    load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
+    if os.path.exists(os.path.join(run_dir, "grid.yaml")):
+        return point_metrics(run_dir)
+    return read_metrics(run_dir)
+
+
 def runs_table_markdown(runs: dict[str, str]) -> str:
     """{label: run_dir} -> a Markdown table, one row per run."""
     cols = (("updates", "{:.1f}"), ("violations", "{:.1f}"), ("episode_length", "{:.0f}"),
             ("control_return", "{:.1f}"), ("final_lambda", "{:.3g}"))
     lines = ["| run | overrides | env steps x seeds | " + " | ".join(c for c, _ in cols)
              + " | last violation step | failed episodes |", "|---" * (len(cols) + 5) + "|"]
-    from jaxcsdac.config import ConfigError
-
     for label, run_dir in runs.items():
-        try:
-            r = run_row(run_dir)
-        except ConfigError as e:
-            raise SystemExit(f"error: {label}={run_dir}: {e}") from None
+        r = _read_run(label, run_dir, run_row)
         over = " ".join(f"`{k}={v if isinstance(v, str) else json.dumps(v)}`"
                         for k, v in sorted(r["overrides"].items()))  # as the CLI takes them
         cells = [f"{fmt.format(r[k][0])} ± {fmt.format(r[k][1])}" for k, fmt in cols]
@@ -229,16 +261,14 @@ def replace_block(text: str, name: str, body: str) -> str:
 def main(argv: list[str]) -> int:
     if argv and argv[0] == "compare" and len(argv) >= 3:
         from jaxcsdac.plots import compare_curves
-        from jaxcsdac.train.grid import point_metrics
-        from jaxcsdac.train.records import read_metrics
 
-        runs = dict(a.split("=", 1) for a in argv[2:])  # a grid folder: its first point
-        compare_curves({k: point_metrics(v) if os.path.exists(os.path.join(v, "grid.yaml"))
-                        else read_metrics(v) for k, v in runs.items()}, argv[1])
+        runs = labelled_runs(argv[2:])
+        compare_curves({k: _read_run(k, v, learning_curves) for k, v in runs.items()},
+                       argv[1])
         return 0
     if argv and argv[0] == "table" and len(argv) >= 4:
         readme, name = argv[1], argv[2]
-        runs = dict(a.rsplit("=", 1) for a in argv[3:])  # a label may hold "=", a path not
+        runs = labelled_runs(argv[3:])
         body = runs_table_markdown(runs)
         with open(readme) as f:
             text = f.read()

@@ -80,3 +80,26 @@ def test_a_grid_of_several_weights_is_refused(tmp_path):
 def test_a_missing_run_folder_is_one_line(tmp_path):
     with pytest.raises(SystemExit, match="not a run folder"):
         main(["table", str(tmp_path / "README.md"), "t", f"x={tmp_path / 'nothing'}"])
+
+
+def test_labels_split_at_the_last_equals_sign():
+    from jaxcsdac.report import labelled_runs
+
+    assert labelled_runs(["lambda <= 1=runs/a", "b=runs/b"]) == {"lambda <= 1": "runs/a",
+                                                                  "b": "runs/b"}
+    with pytest.raises(SystemExit, match="expected LABEL=RUN_DIR"):
+        labelled_runs(["runs/a"])
+    with pytest.raises(SystemExit, match="given twice"):
+        labelled_runs(["x=runs/a", "x=runs/b"])
+
+
+def test_compare_draws_labels_with_equals_and_refuses_a_missing_folder(tmp_path):
+    one = single_run(tmp_path / "one", {}, [300], 1.0)
+    (tmp_path / "one" / "metrics.jsonl").write_text("".join(
+        json.dumps({"env_steps": 8192 * (i + 1), "return": float(i), "violations": 0.0,
+                    "updates_per_episode": 3.0, "lambda": 1.0}) + "\n" for i in range(3)))
+    out = tmp_path / "curves.png"
+    assert main(["compare", str(out), f"lambda <= 1={one}"]) == 0
+    assert out.stat().st_size > 0
+    with pytest.raises(SystemExit, match="nothing.*not a run folder"):
+        main(["compare", str(out), f"x={tmp_path / 'nothing'}"])
