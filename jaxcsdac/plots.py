@@ -31,8 +31,9 @@ def learning_curves(rows: list[dict], path: str, keys=None) -> None:
 
 
 def compare_curves(runs: dict[str, list[dict]], path: str, keys=None) -> None:
-    """Learning curves of several runs side by side ({label: metrics rows})."""
-    keys = keys or ["return", "violations", "updates_per_episode", "lambda"]
+    """Learning curves of several runs side by side ({label: metrics rows}); ``delta``'s
+    sign says whether the decrease condition held (< 0), which lambda follows."""
+    keys = keys or ["return", "violations", "updates_per_episode", "lambda", "delta"]
     fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.9 * len(keys)), sharex=True)
     for label, rows in runs.items():
         steps = np.array([r["env_steps"] for r in rows], float)

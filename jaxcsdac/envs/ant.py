@@ -4,7 +4,8 @@ The model is Brax's ``envs/assets/ant.xml`` loaded the way Brax loads it (joint-
 fused into their parents) with the solver options Brax sets for its ``mjx`` backend; the
 reward is Brax's (forward velocity + healthy reward - control cost - contact cost, the last
 being 0 as in Brax's default ``use_contact_forces=False``), ``n_frames`` physics steps per
-control step, and the episode terminates as Brax's does, on an unhealthy torso height.
+control step, and the episode terminates as Brax's does, on an unhealthy torso height
+(``terminate_when_unhealthy=false``: never, the healthy reward then paid only while healthy).
 
 The safety constraint is on forward speed: C = max(|v| - speed_limit, 0), with v the torso's
 x-velocity as the forward reward computes it (the torso's x displacement over one control
@@ -53,6 +54,8 @@ class AntConfig:
     # the torso's healthy height range [min, max] (m)
     healthy_z_min: float = param(0.2, relation=("<", "healthy_z_max"))
     healthy_z_max: float = 1.0
+    # Brax's option: false never terminates and pays the healthy reward only while healthy
+    terminate_when_unhealthy: bool = True
     reset_noise_scale: float = param(0.1, ge=0.0)
     n_frames: int = param(5, ge=1)  # physics steps per control step
     solver: str = param("newton", choices=tuple(_SOLVERS))  # "newton" (Brax's mjx) or "cg"
@@ -268,9 +271,14 @@ class Ant:
         z = x1[2]
         ctrl_cost = self.cfg.ctrl_cost_weight * jnp.sum(jnp.square(u))
         contact_cost = 0.0  # Brax's use_contact_forces=False
-        # Brax with terminate_when_unhealthy=True pays the healthy reward unconditionally.
-        reward = v + self.cfg.healthy_reward - ctrl_cost - contact_cost
         unhealthy = (z < self.cfg.healthy_z_min) | (z > self.cfg.healthy_z_max)
+        # As Brax: terminating, the healthy reward is paid unconditionally (an unhealthy
+        # step ends the episode); not terminating, only while healthy.
+        healthy = self.cfg.healthy_reward
+        if not self.cfg.terminate_when_unhealthy:
+            healthy = healthy * (1.0 - unhealthy.astype(jnp.float32))
+            unhealthy = jnp.zeros_like(unhealthy)
+        reward = v + healthy - ctrl_cost - contact_cost
         return PlantStep(
             state=nxt,
             obs=self.obs(nxt),

@@ -145,6 +145,28 @@ def test_reward_termination_constraint(ant, jitted):
         assert float(out.terminated) == 1.0
 
 
+@pytest.mark.timeout(300)
+def test_without_termination_the_healthy_reward_is_paid_only_while_healthy():
+    """Brax's terminate_when_unhealthy=False (brax/envs/ant.py): never done, and the reward
+    is forward + healthy_reward * is_healthy - ctrl cost."""
+    ant = Ant(AntConfig(terminate_when_unhealthy=False))
+    reset, step = jax.jit(ant.reset), jax.jit(ant.step)
+    forward = jax.jit(lambda d: mjx.forward(ant.mjx_model, d))
+    dt = ant.cfg.n_frames * ant.mj_model.opt.timestep
+    data, _ = reset(jax.random.PRNGKey(0))
+    flipped = data.qpos.at[2].set(0.1).at[3:7].set(jnp.array([0.0, 1.0, 0.0, 0.0]))
+    for qpos, healthy in ((data.qpos, True), (flipped, False)):
+        start = forward(data.replace(qpos=qpos, qvel=jnp.zeros_like(data.qvel)))
+        u = jnp.full(8, 0.5)
+        out = step(start, u)
+        z = float(out.state.xpos[1, 2])
+        assert (ant.cfg.healthy_z_min <= z <= ant.cfg.healthy_z_max) == healthy, z
+        v = (out.state.xpos[1, 0] - start.xpos[1, 0]) / dt
+        expected = v + ant.cfg.healthy_reward * healthy - ant.cfg.ctrl_cost_weight * 8 * 0.25
+        np.testing.assert_allclose(out.reward, expected, rtol=1e-5, atol=1e-5)
+        assert float(out.terminated) == 0.0
+
+
 @pytest.mark.timeout(900)
 def test_fused_env_vmapped_step_large_batches():
     """jit(vmap(step)) of the ICPS Ant env (plant + trigger + downlink + auto-reset) at the
