@@ -217,7 +217,7 @@ def _read_run(label: str, run_dir: str, read):
         raise SystemExit(f"error: {label}={run_dir}: {e}") from None
 
 
-def learning_curves(run_dir: str) -> list[dict]:
+def run_curves(run_dir: str) -> list[dict]:
     """A run's metrics rows; a grid folder's first point."""
     from jaxcsdac.train.grid import point_metrics
     from jaxcsdac.train.records import read_metrics
@@ -263,7 +263,7 @@ def main(argv: list[str]) -> int:
         from jaxcsdac.plots import compare_curves
 
         runs = labelled_runs(argv[2:])
-        compare_curves({k: _read_run(k, v, learning_curves) for k, v in runs.items()},
+        compare_curves({k: _read_run(k, v, run_curves) for k, v in runs.items()},
                        argv[1])
         return 0
     if argv and argv[0] == "table" and len(argv) >= 4:
