@@ -25,6 +25,13 @@ def test_bad_value_names_the_key(flat, key):
     assert "\n" not in str(e.value)
 
 
+@pytest.mark.parametrize("env, key, owner", [("cartpole", "speed_limit", "ant"),
+                                             ("ant", "tau", "cartpole")])
+def test_a_key_of_the_other_env_says_whose_it_is(env, key, owner):
+    with pytest.raises(ConfigError, match=f"'{key}' is a key of env={owner}, not of env={env}"):
+        resolve_config({"env": env, key: 1.0})
+
+
 def test_env_defaults_and_round_trip():
     cfg = resolve_config({"env": "cartpole", "mu1": 0.5, "num_embb_users": 4})
     assert cfg.num_envs == 256 and cfg.mu1 == 0.5 and cfg.env_kwargs == {"num_embb_users": 4}
