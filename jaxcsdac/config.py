@@ -245,12 +245,14 @@ def field_names(cls: type) -> set[str]:
 
 
 def split_overrides(
-    overrides: dict[str, Any], groups: dict[str, type | set[str]], what: str
+    overrides: dict[str, Any], groups: dict[str, type | set[str]], what: str,
+    elsewhere: dict[str, str] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Sorts flat ``key=value`` overrides into the group (a dataclass, or a set of key
     names) each key belongs to; the first group naming a key owns it.
 
-    Raises ConfigError naming the first unknown key (and the closest known ones).
+    Raises ConfigError naming the first unknown key: where ``elsewhere`` knows it (key ->
+    "a key of env=ant, not of env=cartpole"), whose it is; else the closest known ones.
     """
     owners: dict[str, str] = {}
     for group, keys in groups.items():
@@ -258,6 +260,8 @@ def split_overrides(
             owners.setdefault(name, group)
     out: dict[str, dict[str, Any]] = {g: {} for g in groups}
     for key, value in overrides.items():
+        if key not in owners and key in (elsewhere or {}):
+            raise ConfigError(f"{key!r} is {elsewhere[key]}")
         if key not in owners:
             close = difflib.get_close_matches(str(key), list(owners), n=3)
             hint = f"; did you mean {' or '.join(close)}?" if close else ""

@@ -271,19 +271,21 @@ class Ant:
         z = x1[2]
         ctrl_cost = self.cfg.ctrl_cost_weight * jnp.sum(jnp.square(u))
         contact_cost = 0.0  # Brax's use_contact_forces=False
-        unhealthy = (z < self.cfg.healthy_z_min) | (z > self.cfg.healthy_z_max)
+        unhealthy = ((z < self.cfg.healthy_z_min) | (z > self.cfg.healthy_z_max)).astype(
+            jnp.float32)
         # As Brax: terminating, the healthy reward is paid unconditionally (an unhealthy
         # step ends the episode); not terminating, only while healthy.
-        healthy = self.cfg.healthy_reward
-        if not self.cfg.terminate_when_unhealthy:
-            healthy = healthy * (1.0 - unhealthy.astype(jnp.float32))
-            unhealthy = jnp.zeros_like(unhealthy)
-        reward = v + healthy - ctrl_cost - contact_cost
+        if self.cfg.terminate_when_unhealthy:
+            healthy_reward, terminated = self.cfg.healthy_reward, unhealthy
+        else:
+            healthy_reward = self.cfg.healthy_reward * (1.0 - unhealthy)
+            terminated = jnp.zeros_like(unhealthy)
+        reward = v + healthy_reward - ctrl_cost - contact_cost
         return PlantStep(
             state=nxt,
             obs=self.obs(nxt),
             reward=reward.astype(jnp.float32),
-            terminated=unhealthy.astype(jnp.float32),
+            terminated=terminated,
             constraint=jnp.maximum(jnp.abs(v) - self.cfg.speed_limit, 0.0).astype(jnp.float32),
         )
 

@@ -27,17 +27,6 @@ from jaxcsdac.envs.ofdma import NetworkConfig
 _BATCH = "num_envs * unroll_length"
 
 
-def _refuse_other_env_keys(values: dict[str, Any], env: str, groups: dict) -> None:
-    """A plant key of another env (speed_limit with env=cartpole): say whose key it is."""
-    known = set().union(*(g if isinstance(g, set) else field_names(g) for g in groups.values()))
-    for key in values:
-        if key in known:
-            continue
-        owners = [e for e in ENV_NAMES if e != env and key in field_names(plant_config_class(e))]
-        if owners:
-            raise ConfigError(f"{key!r} is a key of env={owners[0]}, not of env={env}")
-
-
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Every field's allowed values sit beside its default (``param``): ``check_fields``
@@ -104,10 +93,14 @@ class TrainConfig:
         if not isinstance(env, str) or env not in ENV_NAMES:
             raise ConfigError(f"env: unknown env {env!r}; choose one of {', '.join(ENV_NAMES)}")
         train_keys = field_names(cls) - {"agent", "env_config"}
-        group_types = {"train": train_keys, "agent": AgentConfig, "icps": ICPSConfig,
-                       "network": NetworkConfig, "plant": plant_config_class(env)}
-        _refuse_other_env_keys(values, env, group_types)
-        groups = split_overrides(values, group_types, "config")
+        other_envs = {k: f"a key of env={e}, not of env={env}"
+                      for e in ENV_NAMES if e != env for k in field_names(plant_config_class(e))}
+        groups = split_overrides(
+            values,
+            {"train": train_keys, "agent": AgentConfig, "icps": ICPSConfig,
+             "network": NetworkConfig, "plant": plant_config_class(env)},
+            "config", elsewhere=other_envs,
+        )
         agent_kw = groups["agent"]
         if "hidden" in agent_kw:
             hidden = agent_kw["hidden"]
