@@ -1,9 +1,14 @@
 """The CSDAC agent (Section III): acting in cascade and the losses of both modules.
 
 Base module (DAC over beta and u): pi_H0 and pi_L0 are PPO actors on the same samples
-(Lemmas 3-4, Theorem 2) with one critic V^0; both actor losses add lambda * Delta, Delta
-the Lyapunov decrease term of Theorem 1 computed with a' drawn from the current policies at
-s' (reparameterized u', expectation over beta'), so its gradient reaches both actors.
+(Lemmas 3-4, Theorem 2) with one critic V^0, and the stability term in both actors' losses:
+- ``lyapunov_form=contraction`` (default): Gamma_C(s) >= 0 is a cost critic; both actors'
+  surrogates use the Lagrangian advantage (A_r - lambda A^C) / (1 + lambda), lambda from a
+  PI step on the contraction estimate e (``lyapunov.py``); ``lyapunov_gradient=reparam``
+  keeps the paper's lambda * Delta through a' instead, with that lambda.
+- ``lyapunov_form=paper``: lambda * Delta, Delta the decrease term of Theorem 1 computed with
+  a' drawn from the current policies at s' (reparameterized u', expectation over beta'),
+  lambda by dual ascent on Delta per minibatch (eqs. upsilon, stability, lambda).
 First module (DAC over A and P): pi_H1 and pi_L1 are PPO actors with critic V^1.
 """
 
@@ -29,12 +34,23 @@ class AgentConfig:
     entropy_coef: float = 0.03  # on the discrete policies pi_H0 and pi_H1
     value_loss: str = "abs"  # "abs" (the paper) or "squared"
     alpha3: float = 0.1
-    rho: float = 0.0
+    rho: float = 1e-3  # Lambda = {s : C(s) >= rho}
     lyapunov: bool = True  # false: lambda fixed at 0 (the unconstrained ablation)
-    lyapunov_target: str = "cost"  # "cost": C(s,a); "discounted": C + gamma_l Gamma_C'
-    lyapunov_discount: float = 0.99
+    # "contraction" (default): e over the rollout, PI lambda, Gamma_C a cost critic;
+    # "paper": Delta of eq. stability per minibatch, lambda by eq. lambda
+    lyapunov_form: str = "contraction"
+    # contraction form: "advantage" (Lagrangian cost advantage) or "reparam" (Delta via a')
+    lyapunov_gradient: str = "advantage"
+    lyapunov_horizon: int = 10  # N of the contraction estimate
+    # Gamma_C's target in the paper/reparam forms: "cost" C(s,a), or "discounted"
+    lyapunov_target: str = "cost"
+    lyapunov_discount: float = 0.99  # gamma of the discounted cost (the cost critic's)
     lambda_init: float = 1.0
-    lambda_lr: float = 0.05
+    lambda_lr: float = 0.05  # paper form: dual ascent on Delta, in log space
+    lambda_ki: float = 0.2  # contraction form: the PI's integral gain, per iteration
+    lambda_kp: float = 0.5  # and its proportional gain on the moving average of e
+    lambda_ema: float = 0.1  # that average's rate
+    lambda_min_samples: int = 32  # no lambda step while Lambda holds fewer samples
     lambda_max: float = 100.0
     periodic: bool = False  # beta = 1 at every step (the time-triggered baseline)
     power_init: float = 0.6  # initial mean unit power level (0.6: about +2 dBm)
@@ -57,6 +73,7 @@ class Decision:
     logp_l1: jax.Array
     v0: jax.Array
     v1: jax.Array
+    vc: jax.Array  # Gamma_C(s) of the cost critic (0 when Gamma_C is a function of (s, a))
 
 
 @struct.dataclass
@@ -79,6 +96,7 @@ class Batch:
     target0: jax.Array
     adv1: jax.Array
     target1: jax.Array
+    target_c: jax.Array  # the cost critic's target (contraction form, advantage gradient)
     constraint: jax.Array
     terminated: jax.Array
     replay: jax.Array  # 1 where the sample is in D^Lambda
@@ -90,7 +108,14 @@ class CSDACAgent:
     def __init__(self, sizes: NetworkSizes, cfg: AgentConfig):
         self.sizes, self.cfg = sizes, cfg
         self.nets = CSDACNetworks(sizes, cfg.hidden, cfg.power_init, cfg.u_log_std,
-                                  cfg.power_log_std)
+                                  cfg.power_log_std, cost_critic=self.cost_critic)
+
+    @property
+    def cost_critic(self) -> bool:
+        """True when Gamma_C(s) is a state cost critic whose GAE advantage shapes the actors
+        (contraction form, advantage gradient); else Gamma_C(s, beta, u) as in the paper."""
+        return (self.cfg.lyapunov_form == "contraction"
+                and self.cfg.lyapunov_gradient == "advantage")
 
     def init(self, key: jax.Array) -> dict:
         return self.nets.init(key)
@@ -146,6 +171,7 @@ class CSDACAgent:
                      * self._assigned(assign)).sum(-1),
             v0=nets.base_value.apply(params["v0"], obs0)[0],
             v1=nets.first_value.apply(params["v1"], obs1_full)[0],
+            vc=self.cost_value(params, obs0),
         )
 
     def base_value(self, params: dict, obs0: jax.Array) -> jax.Array:
@@ -153,6 +179,12 @@ class CSDACAgent:
 
     def first_value(self, params: dict, obs1_full: jax.Array) -> jax.Array:
         return self.nets.first_value.apply(params["v1"], obs1_full)[..., 0]
+
+    def cost_value(self, params: dict, obs0: jax.Array) -> jax.Array:
+        """Gamma_C(s) as the cost critic; zeros where Gamma_C takes (s, a)."""
+        if not self.cost_critic:
+            return jnp.zeros(obs0.shape[:-1], obs0.dtype)
+        return self.nets.lyapunov_critic.apply(params["gamma_c"], obs0)
 
     # --- losses ---
     def expected_lyapunov(self, params: dict, gamma_params: dict, obs0: jax.Array,
@@ -172,11 +204,13 @@ class CSDACAgent:
             return g_send
         return probs[..., 0] * g_hold + probs[..., 1] * g_send
 
-    def loss(self, params: dict, log_lambda: jax.Array, mb: Batch, key: jax.Array):
+    def loss(self, params: dict, lam: jax.Array, mb: Batch, key: jax.Array):
         """The summed loss of all seven networks on one minibatch, and its diagnostics.
 
-        Each term depends on its own network's parameters only, except lambda * Delta,
-        which reaches both base actors (Gamma_C is frozen inside it)."""
+        ``lam`` is lambda (data). Each term depends on its own network's parameters only,
+        except lambda * Delta (paper form, reparam gradient), which reaches both base actors
+        (Gamma_C is frozen inside it). With the cost critic, ``mb.adv0`` already holds the
+        Lagrangian advantage."""
         cfg, nets = self.cfg, self.nets
         # Base module: PPO for pi_H0 and pi_L0 on the shared advantage.
         adv0 = ppo.normalize(mb.adv0)
@@ -193,24 +227,14 @@ class CSDACAgent:
         v0 = self.base_value(params, mb.obs0)
         loss_v0 = ppo.value_loss(v0, mb.target0, cfg.value_loss)
 
-        # Lyapunov critic and the stability term.
-        frozen = jax.lax.stop_gradient(params["gamma_c"])
-        gamma_next = self.expected_lyapunov(params, frozen, mb.next_obs0, mb.u_applied, key)
-        gamma_now = nets.lyapunov_critic.apply(params["gamma_c"], mb.obs0, mb.beta,
-                                               mb.u_applied)
-        in_now = (mb.constraint >= cfg.rho).astype(jnp.float32)
-        in_next = (jax.lax.stop_gradient(gamma_next) >= cfg.rho).astype(jnp.float32)
-        if cfg.lyapunov_target == "discounted":
-            target = mb.constraint + cfg.lyapunov_discount * (1.0 - mb.terminated) * (
-                jax.lax.stop_gradient(gamma_next))
+        lam = jax.lax.stop_gradient(lam) if cfg.lyapunov else jnp.float32(0.0)
+        if self.cost_critic:
+            loss_gamma = ppo.value_loss(self.cost_value(params, mb.obs0), mb.target_c,
+                                        "squared")
+            delta = loss_stab = jnp.float32(0.0)
         else:
-            target = mb.constraint
-        loss_gamma = lyapunov.lyapunov_loss(gamma_now, target, mb.replay * in_now)
-        delta = lyapunov.stability_delta(
-            gamma_next, jax.lax.stop_gradient(gamma_now), mb.constraint, in_next, in_now,
-            cfg.alpha3, mb.replay)
-        lam = jnp.exp(log_lambda) if cfg.lyapunov else jnp.float32(0.0)
-        loss_stab = jax.lax.stop_gradient(lam) * delta
+            loss_gamma, delta = self._stability_terms(params, mb, key)
+            loss_stab = lam * delta
 
         # First module: PPO for pi_H1 and pi_L1.
         adv1 = ppo.normalize(mb.adv1)
@@ -240,7 +264,40 @@ class CSDACAgent:
         }
         return total, diag
 
-    def update_lambda(self, log_lambda: jax.Array, delta: jax.Array) -> jax.Array:
-        if not self.cfg.lyapunov:
-            return log_lambda
-        return lyapunov.lambda_step(log_lambda, delta, self.cfg.lambda_lr, self.cfg.lambda_max)
+    def _stability_terms(self, params: dict, mb: Batch, key: jax.Array):
+        """Gamma_C(s, a)'s regression (eq. upsilon) on D^Lambda and Delta (eq. stability)
+        through a' from the current policies at s' (Gamma_C frozen inside Delta)."""
+        cfg, nets = self.cfg, self.nets
+        frozen = jax.lax.stop_gradient(params["gamma_c"])
+        gamma_next = self.expected_lyapunov(params, frozen, mb.next_obs0, mb.u_applied, key)
+        gamma_now = nets.lyapunov_critic.apply(params["gamma_c"], mb.obs0, mb.beta,
+                                               mb.u_applied)
+        in_now = (mb.constraint >= cfg.rho).astype(jnp.float32)
+        in_next = (jax.lax.stop_gradient(gamma_next) >= cfg.rho).astype(jnp.float32)
+        if cfg.lyapunov_target == "discounted":
+            target = mb.constraint + cfg.lyapunov_discount * (1.0 - mb.terminated) * (
+                jax.lax.stop_gradient(gamma_next))
+        else:
+            target = mb.constraint
+        loss_gamma = lyapunov.lyapunov_loss(gamma_now, target, mb.replay * in_now)
+        delta = lyapunov.stability_delta(
+            gamma_next, jax.lax.stop_gradient(gamma_now), mb.constraint, in_next, in_now,
+            cfg.alpha3, mb.replay)
+        return loss_gamma, delta
+
+    def update_lambda(self, lam: jax.Array, delta: jax.Array) -> jax.Array:
+        """The paper form's per-minibatch dual step on Delta (eq. lambda), in log space;
+        the contraction form steps lambda once per iteration instead (``step_multiplier``)."""
+        if not self.cfg.lyapunov or self.cfg.lyapunov_form != "paper":
+            return lam
+        return jnp.exp(lyapunov.lambda_step(jnp.log(lam), delta, self.cfg.lambda_lr,
+                                            self.cfg.lambda_max))
+
+    def step_multiplier(self, m: lyapunov.Multiplier, e: jax.Array, count: jax.Array
+                        ) -> lyapunov.Multiplier:
+        """The contraction form's PI step of lambda on this rollout's e."""
+        cfg = self.cfg
+        if not cfg.lyapunov or cfg.lyapunov_form != "contraction":
+            return m
+        return lyapunov.pi_step(m, e, count, cfg.lambda_ki, cfg.lambda_kp, cfg.lambda_ema,
+                                cfg.lambda_max, cfg.lambda_min_samples)

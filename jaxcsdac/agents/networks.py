@@ -1,7 +1,8 @@
 """The seven networks of CSDAC (flax.linen), each a small MLP.
 
 Base module:  pi_H0 (beta | s^0) 2 logits; pi_L0 (u | s^0, beta) Gaussian mean, state-free
-              log-std; V^0 (s^0); the Lyapunov critic Gamma_C(s^0, beta, u) >= 0 (ReLU out).
+              log-std; V^0 (s^0); the Lyapunov critic Gamma_C(s^0, beta, u) >= 0 (ReLU out),
+              or Gamma_C(s^0) >= 0 as the cost critic of the contraction form.
 First module: pi_H1 (A | s^1) (J, N+1) logits; pi_L1 (P | s^1, A) Gaussian over the (J,)
               unit power levels (mapped to dBm between floor and cap by the env's
               ``power_from_unit``); V^1 (s^1). s^1 here includes beta[k] (the cascade).
@@ -60,12 +61,19 @@ class GaussianHead(nn.Module):
 
 
 class LyapunovCritic(nn.Module):
-    """Gamma_C(s, beta, u): a ReLU output keeps it >= 0 (the paper's construction)."""
+    """Gamma_C(s, beta, u): a ReLU output keeps it >= 0 (the paper's construction).
+
+    ``state_only``: Gamma_C(s), the cost critic of the contraction form, with a softplus
+    output: still >= 0, but without ReLU's dead zone, which would stop the gradient on the
+    states of zero cost (most of them) and leave the critic stuck at 0."""
 
     hidden: Sequence[int]
+    state_only: bool = False
 
     @nn.compact
-    def __call__(self, obs, beta, u):
+    def __call__(self, obs, beta=None, u=None):
+        if self.state_only:
+            return nn.softplus(MLP(self.hidden, 1)(obs)[..., 0])
         x = jnp.concatenate([obs, jnp.asarray(beta, obs.dtype)[..., None], u], axis=-1)
         return nn.relu(MLP(self.hidden, 1)(x)[..., 0])
 
@@ -99,14 +107,14 @@ class CSDACNetworks:
     """Holds the seven flax modules and initializes their parameters as one dict."""
 
     def __init__(self, sizes: NetworkSizes, hidden: Sequence[int], power_init: float,
-                 u_log_std: float, power_log_std: float):
+                 u_log_std: float, power_log_std: float, cost_critic: bool = False):
         self.sizes = sizes
         hidden = tuple(hidden)
         j, n = sizes.num_subcarriers, sizes.num_users
         self.base_policy = MLP(hidden, 2, out_scale=0.01)  # pi_H0 logits
         self.control_policy = GaussianHead(hidden, sizes.control, init_log_std=u_log_std)
         self.base_value = MLP(hidden, 1)
-        self.lyapunov_critic = LyapunovCritic(hidden)
+        self.lyapunov_critic = LyapunovCritic(hidden, state_only=cost_critic)
         self.subcarrier_policy = SubcarrierPolicy(hidden, j, n)
         self.power_policy = GaussianHead(hidden, j, low=0.0, high=1.0, init_mean=power_init,
                                          init_log_std=power_log_std)

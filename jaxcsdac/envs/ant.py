@@ -62,6 +62,9 @@ class AntConfig:
     iterations: int = param(1, ge=1)  # constraint solver iterations (Brax mjx: 1)
     ls_iterations: int = param(4, ge=1)  # line-search iterations (Brax mjx: 4)
     speed_limit: float = param(2.3, gt=0.0)  # C = max(|v| - speed_limit, 0)
+    # a displaced start (the UUB recovery test): torso x-velocity ~ U[low, high] x the limit
+    displaced_low: float = param(1.2, gt=1.0, relation=("<=", "displaced_high"))
+    displaced_high: float = 1.8
     # "mjx": MJX inside the XLA program; "native": MuJoCo's C engine through a callback
     physics: str = param("mjx", choices=PHYSICS)
     native_threads: int = param(0, ge=0)  # host threads of the native engine (0: all cores)
@@ -203,8 +206,11 @@ class Ant:
         """(27,) float32 concat(qpos[2:] (13,), qvel (14,)), as Brax's ``_get_obs``."""
         return jnp.concatenate([data.qpos[2:], data.qvel]).astype(jnp.float32)
 
-    def reset(self, key: jax.Array) -> tuple[mjx.Data | NativeData, jax.Array]:
+    def reset(self, key: jax.Array, displaced: bool | jax.Array = False
+              ) -> tuple[mjx.Data | NativeData, jax.Array]:
         """Brax's reset: qpos = init_qpos + U(-noise, noise), qvel = noise * N(0, 1).
+        ``displaced`` (a bool, traced or not) starts the torso moving forward at
+        U[displaced_low, displaced_high] x speed_limit, outside the bound |v| <= limit.
 
         Only the positions are computed (``mjx.kinematics``: the free joint's quaternion is
         normalized in qpos and xpos set, bit for bit as ``mjx.forward`` does), not the full
@@ -226,6 +232,11 @@ class Ant:
             key_q, (self.mj_model.nq,), m.qpos0.dtype, -noise, noise
         )
         qvel = noise * jax.random.normal(key_v, (self.mj_model.nv,), m.qpos0.dtype)
+        if displaced is not False:
+            speed = self.cfg.speed_limit * jax.random.uniform(
+                jax.random.fold_in(key, 1), (), m.qpos0.dtype, self.cfg.displaced_low,
+                self.cfg.displaced_high)
+            qvel = jnp.where(displaced, qvel.at[0].set(speed), qvel)
         data = mjx.kinematics(m, mjx.make_data(m).replace(qpos=qpos, qvel=qvel))
         if self.native is not None:
             data = NativeData(qpos=data.qpos, qvel=data.qvel,

@@ -29,6 +29,9 @@ class CartPoleConfig:
     # C = max(|x| - constraint_x, 0)
     constraint_x: float = param(1.1, ge=0.0, relation=("<", "x_threshold"))
     init_range: float = param(0.05, gt=0.0)
+    # a displaced start (the UUB recovery test): |x0| ~ U[low, high], random sign
+    displaced_low: float = param(1.3, ge=0.0, relation=("<=", "displaced_high"))
+    displaced_high: float = param(1.9, ge=0.0, relation=("<", "x_threshold"))
 
     def __post_init__(self):
         check_fields(self)  # the types and the ranges declared above
@@ -82,9 +85,19 @@ class CartPole:
     obs_size: int = 4
     action_size: int = 1
 
-    def reset(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def reset(self, key: jax.Array, displaced: bool | jax.Array = False
+              ) -> tuple[jax.Array, jax.Array]:
+        """Gym's reset, U(-init_range, init_range)^4; ``displaced`` (a bool, traced or not)
+        moves the cart to |x0| ~ U[displaced_low, displaced_high] with a random sign,
+        outside the bound |x| <= constraint_x, the rest of the state as Gym's."""
         r = self.cfg.init_range
         state = jax.random.uniform(key, (4,), jnp.float32, -r, r)
+        if displaced is not False:
+            k_mag, k_sign = jax.random.split(jax.random.fold_in(key, 1))
+            mag = jax.random.uniform(k_mag, (), jnp.float32, self.cfg.displaced_low,
+                                     self.cfg.displaced_high)
+            x0 = jnp.where(jax.random.bernoulli(k_sign), mag, -mag)
+            state = jnp.where(displaced, state.at[0].set(x0), state)
         return state, state
 
     def step(self, state: jax.Array, u: jax.Array) -> PlantStep:

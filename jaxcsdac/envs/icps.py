@@ -118,6 +118,9 @@ class ICPSConfig:
     drop_on_outage: bool = True
     paper_obs: bool = False  # true: the first module sees no channel gains (the paper's S^1)
     auto_reset: bool = True
+    # the share of episodes (training resets included) that start displaced outside the
+    # bound (the plant's displaced reset; LAC trains from wide initial states)
+    displaced_fraction: float = param(0.0, ge=0.0, le=1.0)
     mu1: float = param(0.2, ge=0.0)
     mu2: float = param(100.0, ge=0.0)
     mu3: float = param(1.0, ge=0.0)
@@ -233,10 +236,17 @@ class ICPSEnv:
         return ICPSObs(base=base.astype(jnp.float32), first=first.astype(jnp.float32))
 
     # --- reset / step ---
-    def reset(self, key: jax.Array, weights: Weights | None = None) -> ICPSState:
+    def reset(self, key: jax.Array, weights: Weights | None = None,
+              displaced: bool | jax.Array | None = None) -> ICPSState:
+        """A fresh episode. ``displaced``: start outside the bound (True), inside (False),
+        or None: displaced with probability ``displaced_fraction``."""
         weights = self.cfg.weights if weights is None else weights
         key, k_plant, k_chan = jax.random.split(key, 3)
-        plant_state, plant_obs = self.plant.reset(k_plant)
+        if displaced is None:
+            frac = self.cfg.displaced_fraction
+            displaced = (False if frac == 0.0
+                         else jax.random.bernoulli(jax.random.fold_in(k_chan, 7), frac))
+        plant_state, plant_obs = self.plant.reset(k_plant, displaced)
         channel = ofdma.channel_reset(k_chan, self.params)
         m, n, j = self.control_size, self.num_users, self.num_subcarriers
         prev_beta = jnp.float32(0.0)

@@ -38,8 +38,9 @@ class Plant(Protocol):
     obs_size: int
     action_size: int
 
-    def reset(self, key: jax.Array) -> tuple[Any, jax.Array]:
-        """Returns (plant state, obs (obs_size,)) of a fresh episode."""
+    def reset(self, key: jax.Array, displaced: bool | jax.Array = False) -> tuple[Any, jax.Array]:
+        """Returns (plant state, obs (obs_size,)) of a fresh episode; ``displaced`` (a bool,
+        traced or not) starts it outside the constraint's bound (the UUB recovery test)."""
         ...
 
     def step(self, state: Any, u: jax.Array) -> PlantStep:

@@ -48,7 +48,7 @@ class EpisodeTracker:
 class TrainState:
     params: dict
     opt_state: Any
-    log_lambda: jax.Array
+    multiplier: lyapunov.Multiplier
     obs0_stats: RunningStats
     obs1_stats: RunningStats
     env_state: ICPSState
@@ -135,7 +135,7 @@ class Trainer:
         return TrainState(
             params=params,
             opt_state=self._optimizer().init(params),
-            log_lambda=jnp.log(jnp.float32(self.agent.cfg.lambda_init)),
+            multiplier=lyapunov.Multiplier.create(self.agent.cfg.lambda_init),
             obs0_stats=RunningStats.create(self.env.base_obs_size),
             obs1_stats=RunningStats.create(self.env.first_obs_size),
             env_state=env_state,
@@ -159,6 +159,7 @@ class Trainer:
             info = nxt.info
             next_o0 = self._norm0(ts, info.final_base_obs)
             v0_next = agent.base_value(ts.params, next_o0)
+            vc_next = agent.cost_value(ts.params, next_o0)
             running = jax.tree.map(jnp.add, running, episode_increments(nxt))
             done_sums = jax.tree.map(lambda s, r: s + r * nxt.done, done_sums, running)
             done_count = done_count + nxt.done.sum()
@@ -166,6 +167,7 @@ class Trainer:
             out = dict(
                 raw0=env_state.obs.base, raw1=env_state.obs.first, obs0=o0, obs1=o1,
                 next_obs0=next_o0, dec=dec, u_applied=info.u_applied, v0_next=v0_next,
+                vc_next=vc_next,
                 r0=nxt.reward_base, r1=nxt.reward_first, terminated=info.terminated,
                 done=nxt.done, constraint=info.constraint, beta=info.beta,
                 delivered=info.delivered, tx_power=info.tx_power,
@@ -179,7 +181,17 @@ class Trainer:
         carry, traj = jax.lax.scan(step, carry, jax.random.split(key, self.cfg.unroll_length))
         return carry, traj
 
-    def _make_batch(self, ts: TrainState, env_state: ICPSState, traj: dict, key) -> Batch:
+    def _multiplier_step(self, ts: TrainState, traj: dict):
+        """The contraction form's once-per-iteration lambda step on this rollout's e."""
+        acfg = self.agent.cfg
+        c_future, valid = lyapunov.future_cost(traj["constraint"], traj["terminated"],
+                                               traj["done"], acfg.lyapunov_horizon)
+        e, count = lyapunov.contraction_estimate(traj["constraint"], c_future, valid,
+                                                 acfg.rho, acfg.alpha3)
+        return self.agent.step_multiplier(ts.multiplier, e, count), e, count
+
+    def _make_batch(self, ts: TrainState, env_state: ICPSState, traj: dict, key,
+                    lam: jax.Array) -> Batch:
         cfg, agent = self.cfg, self.agent
         dec = traj["dec"]
         r0 = traj["r0"] * cfg.reward_scale_base
@@ -187,6 +199,14 @@ class Trainer:
                                 traj["done"], cfg.gamma, cfg.gae_lambda)
         if cfg.value_target == "td":
             target0 = ppo.td_targets(r0, traj["v0_next"], traj["terminated"], cfg.gamma)
+        target_c = jnp.zeros_like(r0)
+        if agent.cost_critic:
+            # The cost on the reward's scale, so that lambda prices C in units of R^0.
+            c = traj["constraint"] * cfg.reward_scale_base
+            adv_c, target_c = ppo.gae(c, dec.vc, traj["vc_next"], traj["terminated"],
+                                      traj["done"], agent.cfg.lyapunov_discount,
+                                      cfg.gae_lambda)
+            adv0 = lyapunov.lagrangian_advantage(adv0, adv_c, lam)
         # The first module's task continues across plant episodes (the network does not
         # terminate): bootstrap through resets, and from V^1 at the rollout's end with
         # beta drawn from the base policy.
@@ -208,24 +228,24 @@ class Trainer:
             beta=dec.beta, u_raw=dec.u_raw, u_applied=traj["u_applied"], assign=dec.assign,
             power_level=dec.power_level, logp_h0=dec.logp_h0, logp_l0=dec.logp_l0,
             logp_h1=dec.logp_h1, logp_l1=dec.logp_l1, adv0=adv0, target0=target0,
-            adv1=adv1, target1=target1, constraint=traj["constraint"],
+            adv1=adv1, target1=target1, target_c=target_c, constraint=traj["constraint"],
             terminated=traj["terminated"], replay=replay,
         )
         return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batch)
 
-    def _update(self, ts: TrainState, batch: Batch, key: jax.Array):
+    def _update(self, ts: TrainState, batch: Batch, key: jax.Array, lam: jax.Array):
         cfg, agent, opt = self.cfg, self.agent, self._optimizer()
         size = cfg.steps_per_iteration
         grad_fn = jax.value_and_grad(agent.loss, has_aux=True)
 
         def minibatch(carry, xs):
-            params, opt_state, log_lambda = carry
+            params, opt_state, lam = carry
             mb, k = xs
-            (_, diag), grads = grad_fn(params, log_lambda, mb, k)
+            (_, diag), grads = grad_fn(params, lam, mb, k)
             updates, opt_state = opt.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
-            log_lambda = agent.update_lambda(log_lambda, diag["delta"])
-            return (params, opt_state, log_lambda), diag
+            lam = agent.update_lambda(lam, diag["delta"])
+            return (params, opt_state, lam), diag
 
         def epoch(carry, k):
             k_perm, k_mb = jax.random.split(k)
@@ -235,7 +255,7 @@ class Trainer:
             keys = jax.random.split(k_mb, cfg.num_minibatches)
             return jax.lax.scan(minibatch, carry, (mbs, keys))
 
-        carry = (ts.params, ts.opt_state, ts.log_lambda)
+        carry = (ts.params, ts.opt_state, lam)
         carry, diag = jax.lax.scan(epoch, carry, jax.random.split(key, cfg.update_epochs))
         return carry, jax.tree.map(jnp.mean, diag)
 
@@ -245,8 +265,10 @@ class Trainer:
         if self.cfg.inject_nan_at >= 0:  # fault injection, to test the divergence guard
             bad = ts.iteration == self.cfg.inject_nan_at
             traj["r0"] = jnp.where(bad, jnp.nan, traj["r0"])
-        batch = self._make_batch(ts, env_state, traj, k_boot)
-        (params, opt_state, log_lambda), diag = self._update(ts, batch, k_upd)
+        multiplier, e, e_count = self._multiplier_step(ts, traj)
+        batch = self._make_batch(ts, env_state, traj, k_boot, multiplier.value)
+        (params, opt_state, lam), diag = self._update(ts, batch, k_upd, multiplier.value)
+        multiplier = multiplier.replace(value=lam)  # the paper form steps it per minibatch
 
         mean_done = episode_summary(
             jax.tree.map(lambda s: s.sum() / jnp.maximum(done_count, 1.0), done_sums))
@@ -256,7 +278,7 @@ class Trainer:
         if self.cfg.normalize_obs:
             stats0, stats1 = stats0.update(traj["raw0"]), stats1.update(traj["raw1"])
         new = TrainState(
-            params=params, opt_state=opt_state, log_lambda=log_lambda, obs0_stats=stats0,
+            params=params, opt_state=opt_state, multiplier=multiplier, obs0_stats=stats0,
             obs1_stats=stats1, env_state=env_state,
             episodes=EpisodeTracker(running=running, last=last), key=key,
             iteration=ts.iteration + 1,
@@ -282,7 +304,9 @@ class Trainer:
             "cap_exceeded": traj["cap"].mean(),
             "constraint": traj["constraint"].mean(),
             "state_finite": jnp.isfinite(traj["raw0"]).all().astype(jnp.float32),
-            "lambda": jnp.exp(log_lambda) if self.agent.cfg.lyapunov else jnp.float32(0),
+            "lambda": lam if self.agent.cfg.lyapunov else jnp.float32(0),
+            "contraction_e": e,  # the decrease estimate of this rollout (all forms)
+            "lambda_samples": e_count,  # its samples in Lambda
             **diag,
         }
         return new, metrics

@@ -51,7 +51,7 @@ def make_batch(agent, params, beta_value=None):
         power_level=dec.power_level, logp_h0=dec.logp_h0, logp_l0=dec.logp_l0,
         logp_h1=dec.logp_h1, logp_l1=dec.logp_l1,
         adv0=jax.random.normal(jax.random.PRNGKey(5), (64,)), target0=z,
-        adv1=jax.random.normal(jax.random.PRNGKey(6), (64,)), target1=z,
+        adv1=jax.random.normal(jax.random.PRNGKey(6), (64,)), target1=z, target_c=z,
         constraint=jnp.abs(jax.random.normal(jax.random.PRNGKey(7), (64,))),
         terminated=z, replay=jnp.ones(64),
     )
@@ -72,7 +72,14 @@ def test_control_policy_gets_no_ppo_gradient_without_updates():
     assert any(float(jnp.abs(x).max()) > 0.0 for x in jax.tree.leaves(g1["pi_l0"]))
 
 
-def test_stability_term_reaches_both_base_actors_not_gamma(agent):
+def test_stability_term_reaches_both_base_actors_not_gamma():
+    """The paper form's lambda * Delta (and the contraction form's reparam gradient)."""
+    for cfg in (AgentConfig(hidden=(16, 16), lyapunov_form="paper"),
+                AgentConfig(hidden=(16, 16), lyapunov_gradient="reparam")):
+        _check_stability_term_reach(CSDACAgent(SIZES, cfg))
+
+
+def _check_stability_term_reach(agent):
     params = agent.init(jax.random.PRNGKey(0))
     # Make Gamma_C non-trivial so that its input gradients are non-zero.
     params = jax.tree.map(lambda x: x * 3.0, params)
@@ -80,14 +87,14 @@ def test_stability_term_reaches_both_base_actors_not_gamma(agent):
     key = jax.random.PRNGKey(1)
 
     def stab_only(p):
-        _, diag = agent.loss(p, jnp.log(jnp.float32(1.0)), mb, key)
+        _, diag = agent.loss(p, jnp.float32(1.0), mb, key)
         return diag["delta"]
 
-    def total(p, log_lam):
-        return agent.loss(p, log_lam, mb, key)[0]
+    def total(p, lam):
+        return agent.loss(p, lam, mb, key)[0]
 
-    g_big = jax.grad(total)(params, jnp.log(jnp.float32(10.0)))
-    g_small = jax.grad(total)(params, jnp.log(jnp.float32(1e-3)))
+    g_big = jax.grad(total)(params, jnp.float32(10.0))
+    g_small = jax.grad(total)(params, jnp.float32(1e-3))
     for name in ("pi_h0", "pi_l0"):
         diff = jax.tree.map(lambda a, b: jnp.abs(a - b).max(), g_big[name], g_small[name])
         assert max(float(x) for x in jax.tree.leaves(diff)) > 0.0, name
@@ -105,3 +112,23 @@ def test_unassigned_subcarriers_do_not_count_in_power_log_prob(agent):
     dec = jax.vmap(agent.act, in_axes=(None, None, None, 0))(params, o0, o1, keys)
     none = (dec.assign == SIZES.num_users).all(-1)
     assert bool(jnp.all(jnp.where(none, dec.logp_l1 == 0.0, True)))
+
+
+def test_cost_critic_form_has_no_delta_term_and_fits_its_target(agent):
+    """Contraction form (the default): lambda acts through the batch's advantage only, so the
+    loss's gradient does not depend on lambda; Gamma_C(s) >= 0 regresses on target_c."""
+    assert agent.cost_critic
+    params = agent.init(jax.random.PRNGKey(0))
+    mb = make_batch(agent, params).replace(target_c=jnp.full(64, 0.7))
+    key = jax.random.PRNGKey(1)
+    g_big = jax.grad(lambda p: agent.loss(p, jnp.float32(10.0), mb, key)[0])(params)
+    g_small = jax.grad(lambda p: agent.loss(p, jnp.float32(0.0), mb, key)[0])(params)
+    for a, b in zip(jax.tree.leaves(g_big), jax.tree.leaves(g_small), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    vc = agent.cost_value(params, mb.obs0)
+    assert vc.shape == (64,) and float(vc.min()) >= 0.0
+    _, diag = agent.loss(params, jnp.float32(1.0), mb, key)
+    want = 0.5 * float(((vc - 0.7) ** 2).mean())
+    assert float(diag["loss_gamma_c"]) == pytest.approx(want, rel=1e-5)
+    assert float(diag["delta"]) == 0.0
+    assert any(float(jnp.abs(x).max()) > 0 for x in jax.tree.leaves(g_big["gamma_c"]))

@@ -61,3 +61,136 @@ def test_replay_mask_keeps_samples_up_to_last_lambda_step():
     ends = jnp.array([0, 0, 0, 0, 1, 0, 0, 0, 0, 0], jnp.float32)[:, None]
     got = np.asarray(lyapunov.replay_mask(in_lambda, ends))[:, 0]
     np.testing.assert_array_equal(got, [1, 1, 1, 1, 0, 1, 1, 1, 0, 0])
+
+
+# --- the contraction form ---
+
+
+def _future_cost_loop(cost, terminated, done, horizon):
+    """The N-step window of one env, written as a plain loop (the reference)."""
+    t_len = len(cost)
+    out, valid = np.zeros(t_len), np.ones(t_len)
+    for k in range(t_len):
+        j, cur, ok = k, cost[k], True
+        for _ in range(horizon):
+            if done[j]:  # the episode ended at j: terminal cost repeated, or unobserved
+                ok = ok and bool(terminated[j])
+                break
+            if j + 1 >= t_len:  # the rollout ends first
+                ok = False
+                break
+            j += 1
+            cur = cost[j]
+        out[k], valid[k] = cur, float(ok)
+    return out, valid
+
+
+def test_future_cost_matches_a_python_loop():
+    # one env: an episode that terminates at step 4, then one truncated at 9, then the
+    # rollout's end cuts the windows of the last steps
+    cost = np.array([0.0, 0.2, 0.4, 0.6, 0.8, 0.0, 0.1, 0.3, 0.2, 0.1, 0.5, 0.4, 0.3])
+    term = np.zeros(13)
+    done = np.zeros(13)
+    term[4] = done[4] = 1.0
+    done[9] = 1.0  # truncation
+    for horizon in (1, 2, 3, 5):
+        got, ok = lyapunov.future_cost(jnp.asarray(cost)[:, None], jnp.asarray(term)[:, None],
+                                       jnp.asarray(done)[:, None], horizon)
+        want, want_ok = _future_cost_loop(cost, term, done, horizon)
+        np.testing.assert_array_equal(np.asarray(ok)[:, 0], want_ok, err_msg=str(horizon))
+        np.testing.assert_allclose(np.asarray(got)[:, 0] * want_ok, want * want_ok,
+                                   err_msg=str(horizon))
+    got, ok = lyapunov.future_cost(jnp.asarray(cost)[:, None], jnp.asarray(term)[:, None],
+                                   jnp.asarray(done)[:, None], 3)
+    assert float(got[2, 0]) == pytest.approx(0.8) and float(ok[2, 0]) == 1.0  # terminal, kept
+    assert float(ok[6, 0]) == 1.0  # its window ends on the truncated step 9 itself
+    assert float(ok[7, 0]) == 0.0  # its window crosses the truncation at 9
+    assert float(ok[11, 0]) == 0.0  # cut by the rollout's end
+
+
+def _e(cost, horizon=3, alpha3=0.1, rho=1e-3):
+    cost = jnp.asarray(cost, jnp.float32)[:, None]
+    z = jnp.zeros_like(cost)
+    fut, ok = lyapunov.future_cost(cost, z, z, horizon)
+    return lyapunov.contraction_estimate(cost, fut, ok, rho, alpha3)
+
+
+def test_quick_return_gives_negative_e_and_drift_positive():
+    back = [0.0, 0.5, 0.3, 0.1] + [0.0] * 12  # an excursion that ends within N steps
+    drift = [0.0] + [0.1 * k for k in range(1, 16)]  # the cart keeps leaving
+    e_back, n_back = _e(back)
+    e_drift, n_drift = _e(drift)
+    assert float(e_back) < 0.0 and float(n_back) == 3
+    assert float(e_drift) > 0.0
+    # a stationary violation: C_{k+N} = C_k, e = alpha3 exactly
+    e_flat, _ = _e([0.4] * 16)
+    assert float(e_flat) == pytest.approx(0.1, rel=1e-5)
+
+
+def test_e_is_zero_with_nothing_in_lambda():
+    e, count = _e([0.0] * 16)
+    assert float(e) == 0.0 and float(count) == 0.0
+
+
+@pytest.mark.parametrize("e, direction", [(0.5, 1), (-0.5, -1)])
+def test_pi_step_signs(e, direction):
+    m = lyapunov.Multiplier.create(2.0)
+    new = lyapunov.pi_step(m, jnp.float32(e), jnp.float32(100), 0.2, 0.5, 0.1, 100.0, 32)
+    assert np.sign(float(new.value - m.value)) == direction
+    assert np.sign(float(new.integral - m.integral)) == direction
+    assert float(new.e_avg) == pytest.approx(0.1 * e)
+
+
+def test_pi_step_stays_in_bounds_and_skips_small_lambda_sets():
+    m = lyapunov.Multiplier.create(1.0)
+    low = lyapunov.pi_step(m, jnp.float32(-100.0), jnp.float32(100), 0.2, 0.5, 0.1, 5.0, 32)
+    assert float(low.value) == 0.0 and float(low.integral) == 0.0
+    high = lyapunov.pi_step(m, jnp.float32(100.0), jnp.float32(100), 0.2, 0.5, 0.1, 5.0, 32)
+    assert float(high.value) == 5.0 and float(high.integral) == 5.0
+    # fewer samples in Lambda than the minimum (an empty Lambda included): no step at all
+    for count in (0.0, 31.0):
+        same = lyapunov.pi_step(m, jnp.float32(3.0), jnp.float32(count), 0.2, 0.5, 0.1, 5.0,
+                                32)
+        assert jax.tree.map(float, same) == jax.tree.map(float, m)
+
+
+def test_cost_advantage_against_a_plain_loop():
+    """A^C by GAE on the cost, and the Lagrangian advantage (A_r - lambda A^C)/(1+lambda)."""
+    from jaxcsdac.agents import ppo
+
+    rng = np.random.default_rng(0)
+    t_len, gamma, lam_gae = 12, 0.99, 0.95
+    c = np.abs(rng.normal(size=t_len))
+    v = np.abs(rng.normal(size=t_len))
+    v_next = np.abs(rng.normal(size=t_len))
+    term = np.zeros(t_len)
+    term[5] = 1.0
+    done = term.copy()
+    adv_c, _ = ppo.gae(*(jnp.asarray(x, jnp.float32)[:, None] for x in (c, v, v_next, term,
+                                                                         done)),
+                       gamma, lam_gae)
+    want, acc = np.zeros(t_len), 0.0
+    for t in reversed(range(t_len)):
+        delta = c[t] + gamma * (1 - term[t]) * v_next[t] - v[t]
+        acc = delta + gamma * lam_gae * (1 - done[t]) * acc
+        want[t] = acc
+    np.testing.assert_allclose(np.asarray(adv_c)[:, 0], want, rtol=1e-5, atol=1e-6)
+    adv_r = rng.normal(size=t_len)
+    got = lyapunov.lagrangian_advantage(jnp.asarray(adv_r), adv_c[:, 0], jnp.float32(3.0))
+    np.testing.assert_allclose(np.asarray(got), (adv_r - 3.0 * want) / 4.0, rtol=1e-5,
+                               atol=1e-6)
+
+
+def test_paper_direct_target_has_no_gradient_in_u_on_cartpole():
+    """Why the paper form's lambda * Delta cannot move u on cart-pole: its direct target
+    C(s[k+1]) does not depend on u[k] (Euler: x[k+1] = x[k] + tau x_dot[k])."""
+    from jaxcsdac.envs.cartpole import cartpole_constraint, cartpole_dynamics
+
+    for x0 in (1.3, -1.6, 2.0):
+        s = jnp.array([x0, 0.4, 0.05, -0.1], jnp.float32)
+        g = jax.grad(lambda f, s=s: cartpole_constraint(cartpole_dynamics(s, f)))(5.0)
+        assert float(g) == 0.0
+        # two steps later it does: the cost critic's long horizon is what can see u
+        g2 = jax.grad(lambda f, s=s: cartpole_constraint(
+            cartpole_dynamics(cartpole_dynamics(s, f), 0.0)))(5.0)
+        assert float(g2) != 0.0
