@@ -2,7 +2,12 @@
 their mean and std, and the figures. Any policy over the env state can be evaluated the
 same way (the trained CSDAC agent, or a baseline).
 
-CLI: ``python -m jaxcsdac.evaluate run_dir=DIR [episodes=50] [deterministic=true]``.
+The UUB recovery test (SPEC §9, Definition 3): ``recovery_episodes`` more episodes that
+start displaced outside the constraint's bound, each recording ``recovery_steps``, the steps
+until the plant re-enters the bound for good (-1: it failed or ended outside).
+
+CLI: ``python -m jaxcsdac.evaluate run_dir=DIR [episodes=50] [recovery_episodes=50]
+[deterministic=true]`` (``recovery_episodes=0``: no recovery test).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ EVAL_METRICS = ("episode_length", "updates", "delivered_updates", "violations",
                 "mean_power_w", "mean_bs_power_w", "control_return", "network_return",
                 "qos_ratio")
 EVAL_SEED = 12345  # the test episodes' key, the same for every run and grid point
+RECOVERY_SEED = 54321  # the displaced episodes' key: other initial states than the standard
 
 
 def agent_policy(trainer: Trainer, ts: TrainState, deterministic: bool = True) -> Policy:
@@ -46,20 +52,24 @@ def agent_policy(trainer: Trainer, ts: TrainState, deterministic: bool = True) -
 
 
 def run_episodes(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
-                 weights: Weights | None = None):
+                 weights: Weights | None = None, displaced: bool = False):
     """Runs ``episodes`` episodes in parallel, each until it ends or reaches the episode
-    length. Returns (per-episode metrics {name: (E,)}, per-step trace {name: (E, T, ...)})."""
-    return jax.jit(lambda k: episode_rollouts(env, policy, k, episodes, weights))(key)
+    length. Returns (per-episode metrics {name: (E,)}, per-step trace {name: (E, T, ...)}).
+    ``displaced``: every episode starts outside the bound (the UUB recovery test), and the
+    metrics add ``recovery_steps`` (E,) int32."""
+    return jax.jit(lambda k: episode_rollouts(env, policy, k, episodes, weights,
+                                              displaced))(key)
 
 
 def episode_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
-                     weights: Weights | None = None):
+                     weights: Weights | None = None, displaced: bool = False):
     """The pure (traceable, vmappable) body of ``run_episodes``."""
     steps = env.episode_length
 
     def one(k):
         k_reset, k_run = jax.random.split(k)
-        state = env.reset(k_reset, weights)
+        # explicit, never None: a training-time displaced_fraction stays out of the test
+        state = env.reset(k_reset, weights, displaced=displaced)
 
         def body(carry, kk):
             state, alive, sums = carry
@@ -82,9 +92,35 @@ def episode_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int
         # from the trace, so that the scanned episode is the same program as without it
         hit = (trace["constraint"] > 0) & (trace["alive"] > 0)
         last = jnp.max(jnp.where(hit, jnp.arange(steps, dtype=jnp.int32), -1))
-        return {**episode_summary(sums), "last_violation_step": last}, trace
+        per = {**episode_summary(sums), "last_violation_step": last}
+        if displaced:  # only here: the standard episodes stay the same program
+            per["recovery_steps"] = recovery_steps(per["episode_length"], last, steps)
+        return per, trace
 
     return jax.vmap(one)(jax.random.split(key, episodes))
+
+
+def recovery_steps(episode_length, last_violation_step, steps: int):
+    """The UUB recovery test (Definition 3): the steps until the plant re-enters the bound
+    for good, (last step with C > 0) + 1, or -1 where it did not recover: the episode
+    ended early (failed) or its last step still had C > 0. 0: it never left the bound.
+
+    episode_length, last_violation_step: (E,) (or scalars), jax or numpy; steps: the
+    episode length T. Returns (E,) int32 (numpy in, numpy out)."""
+    xp = jnp if isinstance(episode_length, jax.Array) else np  # a tracer is a jax.Array
+    last = xp.asarray(last_violation_step).astype(xp.int32)
+    ok = (xp.asarray(episode_length) >= steps) & (last < steps - 1)
+    return xp.where(ok, last + 1, -1).astype(xp.int32)
+
+
+def recovery_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
+                      weights: Weights | None = None) -> dict:
+    """The displaced episodes of the UUB recovery test, pure (traceable, vmappable, as
+    ``episode_rollouts``): per-episode metrics {name: (E,)} with ``recovery_steps``; the
+    trace is dropped (under jit, what is unused is not computed). key:
+    ``PRNGKey(RECOVERY_SEED)`` in the test protocol."""
+    per, _ = episode_rollouts(env, policy, key, episodes, weights, displaced=True)
+    return per
 
 
 def summarize(per_episode: dict, episode_length: int) -> dict:
@@ -113,6 +149,68 @@ def summarize(per_episode: dict, episode_length: int) -> dict:
     }
 
 
+def recovery_summary(per_episode: dict, episode_length: int, rows: bool = True) -> dict:
+    """The eval.json ``recovery`` block of the UUB recovery test (Definition 3) from the
+    displaced episodes' per-episode metrics {name: (E,)} (``recovery_rollouts``; without
+    ``recovery_steps``, it is derived from episode_length and last_violation_step):
+    episodes, recovered, failed (ended before ``episode_length``), max and mean
+    recovery_steps over the recovered episodes (None if none recovered), the mean of the
+    usual metrics (``summarize``'s) and, with ``rows``, per_episode rows with
+    recovery_steps (-1: not recovered). Pure: numpy in, JSON-ready dict out."""
+    if "recovery_steps" in per_episode:
+        rec = np.asarray(per_episode["recovery_steps"], np.int64)
+    else:
+        rec = recovery_steps(np.asarray(per_episode["episode_length"]),
+                             np.asarray(per_episode["last_violation_step"]), episode_length)
+    usual = summarize(per_episode, episode_length)
+    ok = rec >= 0
+    out = {
+        "episodes": usual["episodes"],
+        "recovered": int(ok.sum()),
+        "failed": usual["episodes"] - usual["full_length_episodes"],
+        "max_recovery_steps": int(rec[ok].max()) if ok.any() else None,
+        "mean_recovery_steps": float(rec[ok].mean()) if ok.any() else None,
+        "mean": usual["mean"],
+    }
+    if rows:
+        out["per_episode"] = [{**r, "recovery_steps": int(n)}
+                              for r, n in zip(usual["per_episode"], rec, strict=True)]
+    return out
+
+
+def pool_recovery(blocks: list[dict | None]) -> dict | None:
+    """Several ``recovery_summary`` blocks (one per training seed) as one: episodes,
+    recovered and failed summed, max_recovery_steps the max, mean_recovery_steps and the
+    usual metrics' ``mean`` over all their episodes. None if there is none, or if any block
+    is None (a run without the test: a partial count would read as a whole one)."""
+    if not blocks or any(b is None for b in blocks):
+        return None
+    episodes = sum(b["episodes"] for b in blocks)
+    recovered = sum(b["recovered"] for b in blocks)
+    maxes = [b["max_recovery_steps"] for b in blocks if b["max_recovery_steps"] is not None]
+    return {
+        "episodes": episodes,
+        "recovered": recovered,
+        "failed": sum(b["failed"] for b in blocks),
+        "max_recovery_steps": max(maxes) if maxes else None,
+        # each block's mean over its recovered episodes, weighted by how many
+        "mean_recovery_steps": (sum(b["mean_recovery_steps"] * b["recovered"] for b in blocks
+                                    if b["recovered"]) / recovered if recovered else None),
+        "mean": {k: sum(b["mean"][k] * b["episodes"] for b in blocks) / episodes
+                 for k in blocks[0]["mean"]},
+    }
+
+
+def run_recovery(env: ICPSEnv, policy: Policy, episodes: int, weights: Weights | None = None,
+                 seed: int = RECOVERY_SEED) -> tuple[dict, dict]:
+    """The UUB recovery test of one policy, jitted: (``recovery_summary``'s block, the
+    displaced episodes' trace {name: (E, T, ...)}). The same for every method."""
+    per, trace = run_episodes(env, policy, jax.random.PRNGKey(seed), episodes, weights,
+                              displaced=True)
+    per = jax.tree.map(np.asarray, per)
+    return recovery_summary(per, env.episode_length), trace
+
+
 def _last_violation(per_episode: dict) -> int | None:
     last = int(np.max(np.asarray(per_episode["last_violation_step"])))
     return last if last >= 0 else None
@@ -127,17 +225,37 @@ def format_table(summary: dict, title: str = "") -> str:
     delivered = "n/a (no update sent)" if ratio is None else f"{100 * ratio:.2f}%"
     lines.append(f"full-length episodes: {summary['full_length_episodes']}/{summary['episodes']}"
                  f"; updates delivered: {delivered}")
+    if summary.get("recovery"):
+        lines.append(format_recovery(summary["recovery"]))
     return "\n".join(lines)
 
 
+def format_recovery(block: dict) -> str:
+    """One line for a ``recovery_summary`` block."""
+    steps = ("" if block["max_recovery_steps"] is None else
+             f" (recovery steps: max {block['max_recovery_steps']}, "
+             f"mean {block['mean_recovery_steps']:.1f})")
+    return (f"UUB recovery from displaced starts: {block['recovered']}/{block['episodes']} "
+            f"recovered{steps}; {block['failed']} failed")
+
+
 def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes: int,
-                 seed: int = EVAL_SEED, deterministic: bool = True, metrics_rows=None) -> dict:
-    """Evaluates a trained state; writes eval.json and figures into run_dir if given."""
+                 seed: int = EVAL_SEED, deterministic: bool = True, metrics_rows=None,
+                 recovery_episodes: int | None = None) -> dict:
+    """Evaluates a trained state; writes eval.json and figures into run_dir if given.
+    recovery_episodes: displaced episodes of the UUB recovery test (None: ``episodes``;
+    0: none), under ``summary["recovery"]``."""
     policy = agent_policy(trainer, ts, deterministic)
+    weights = trainer.default_hparams()
     per, trace = run_episodes(trainer.env, policy, jax.random.PRNGKey(seed), episodes,
-                              trainer.default_hparams())
+                              weights, displaced=False)
     summary = summarize(per, trainer.env.episode_length)
     summary["deterministic"] = deterministic
+    recovery_episodes = episodes if recovery_episodes is None else recovery_episodes
+    rec_trace = None
+    if recovery_episodes > 0:
+        summary["recovery"], rec_trace = run_recovery(trainer.env, policy, recovery_episodes,
+                                                      weights)
     if run_dir is not None:
         with open(os.path.join(run_dir, "eval.json"), "w") as f:
             json.dump(summary, f, indent=1)
@@ -147,6 +265,9 @@ def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes
         os.makedirs(figs, exist_ok=True)
         trace = jax.tree.map(np.asarray, trace)
         plots.episode_figures(trace, trainer.env, figs)
+        if rec_trace is not None:
+            plots.recovery_figure(jax.tree.map(np.asarray, rec_trace), trainer.env,
+                                  os.path.join(figs, "recovery.png"))
         if metrics_rows:
             plots.learning_curves(metrics_rows, os.path.join(figs, "learning_curves.png"))
     return summary
@@ -158,14 +279,17 @@ def main(argv: list[str]) -> int:
     from jaxcsdac.train.run import load_run
 
     args = parse_overrides(argv)
-    unknown = set(args) - {"run_dir", "episodes", "deterministic", "seed"}
+    known = ("run_dir", "episodes", "recovery_episodes", "deterministic", "seed")
+    unknown = set(args) - set(known)
     if unknown:
-        raise ConfigError(f"unknown evaluate key {sorted(unknown)[0]!r}; known: run_dir, "
-                          "episodes, deterministic, seed")
+        raise ConfigError(f"unknown evaluate key {sorted(unknown)[0]!r}; known: "
+                          f"{', '.join(known)}")
     if "run_dir" not in args:
         raise ConfigError("run_dir: required (the folder a training run wrote)")
     episodes = args.get("episodes", 50)
     check_positive_int("episodes", episodes)
+    recovery_episodes = args.get("recovery_episodes", episodes)
+    check_positive_int("recovery_episodes", recovery_episodes, minimum=0)
     deterministic = args.get("deterministic", True)
     check_type("deterministic", deterministic, bool)
     seed = args.get("seed", EVAL_SEED)
@@ -173,7 +297,8 @@ def main(argv: list[str]) -> int:
     trainer, ts, step = load_run(str(args["run_dir"]))
     summary = evaluate_run(trainer, ts, str(args["run_dir"]), episodes,
                            seed=seed, deterministic=deterministic,
-                           metrics_rows=read_metrics(str(args["run_dir"])))
+                           metrics_rows=read_metrics(str(args["run_dir"])),
+                           recovery_episodes=recovery_episodes)
     print(format_table(summary, f"{trainer.cfg.env}: {episodes} test episodes, "
                                 f"checkpoint iteration {step}"))
     return 0

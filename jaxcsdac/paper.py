@@ -6,7 +6,9 @@ Cart-pole: CSDAC, the periodic (time-triggered) baseline, and the model-based di
 (LQR + Luo's event trigger + minimum-power allocation). Ant: CSDAC, the same trainer with the
 Lyapunov term off (lambda = 0), and Brax's SAC. CSDAC and periodic train their seeds as one
 vmapped grid (``jaxcsdac.train.grid``); every method is tested on the same ``episodes`` x 300
-steps. Writes ``OUT/paper_results.json``, ``OUT/paper_results.md`` and figures under
+steps, and on as many displaced episodes of the UUB recovery test (Definition 3; each
+method's ``recovery`` entry, from ``evaluate.recovery_summary``). Writes
+``OUT/paper_results.json``, ``OUT/paper_results.md`` and figures under
 ``OUT/figures``; with ``readme=README.md`` the table goes into its ``results:paper`` block.
 """
 
@@ -100,7 +102,16 @@ def _from_seed_rows(rows: list[dict], episodes: int) -> dict:
     out["failed_episodes"] = int(sum(r["failed_episodes"] for r in rows))
     out["test_episodes"] = int(episodes * len(rows))
     out["over"] = "training seeds"
+    out["recovery"] = _recovery([r.get("recovery") for r in rows])
     return out
+
+
+def _recovery(blocks: list[dict | None]) -> dict | None:
+    """A method's UUB recovery entry: the seeds' blocks pooled (``evaluate.pool_recovery``,
+    None where a seed has none)."""
+    from jaxcsdac.evaluate import pool_recovery
+
+    return pool_recovery(blocks)
 
 
 def _from_summary(summaries: list[dict]) -> dict:
@@ -116,6 +127,7 @@ def _from_summary(summaries: list[dict]) -> dict:
     out["failed_episodes"] = int(sum(s["episodes"] - s["full_length_episodes"]
                                      for s in summaries))
     out["test_episodes"] = int(sum(s["episodes"] for s in summaries))
+    out["recovery"] = _recovery([s.get("recovery") for s in summaries])
     return out
 
 
@@ -157,7 +169,7 @@ def run_cartpole(cfg: PaperConfig) -> dict:
     from jaxcsdac import plots
     from jaxcsdac.baselines import run_model_based_episodes
     from jaxcsdac.envs import make_env
-    from jaxcsdac.evaluate import EVAL_SEED, summarize
+    from jaxcsdac.evaluate import EVAL_SEED, RECOVERY_SEED, recovery_summary, summarize
 
     res = {}
     common = {"env": "cartpole", "total_env_steps": cfg.cartpole_steps}
@@ -170,6 +182,11 @@ def run_cartpole(cfg: PaperConfig) -> dict:
     per, trace = run_model_based_episodes(env, jax.random.PRNGKey(EVAL_SEED), cfg.episodes,
                                           cfg.sigma)
     summary = summarize(per, env.episode_length)
+    # the UUB recovery test, the same displaced episodes and summary as every method's
+    per_rec, _ = run_model_based_episodes(env, jax.random.PRNGKey(RECOVERY_SEED),
+                                          cfg.episodes, cfg.sigma, displaced=True)
+    summary["recovery"] = recovery_summary(jax.tree.map(np.asarray, per_rec),
+                                           env.episode_length)
     res["model_based"] = _from_summary([summary])
     res["model_based"]["sigma"] = cfg.sigma
     res["model_based"]["eval_wall_s"] = time.perf_counter() - t0
@@ -187,8 +204,9 @@ def run_cartpole(cfg: PaperConfig) -> dict:
 
 
 def run_ant(cfg: PaperConfig) -> dict:
-    from jaxcsdac.baselines.sac import SACConfig, evaluate_sac, train_sac
+    from jaxcsdac.baselines.sac import SACConfig, evaluate_sac, sac_policy, train_sac
     from jaxcsdac.envs import make_env
+    from jaxcsdac.evaluate import run_recovery
     from jaxcsdac.train.run import resolve_config
 
     res = {}
@@ -210,8 +228,13 @@ def run_ant(cfg: PaperConfig) -> dict:
         make_policy, params, metrics = train_sac(
             env, SACConfig(num_timesteps=cfg.sac_steps, seed=s))
         walls.append(metrics["sac/wall_s"])
-        summaries.append(evaluate_sac(env, make_policy, params, cfg.episodes,
-                                      run_dir=run_dir))
+        summary = evaluate_sac(env, make_policy, params, cfg.episodes)
+        summary["recovery"], _ = run_recovery(env, sac_policy(env, make_policy, params),
+                                              cfg.episodes)
+        os.makedirs(run_dir, exist_ok=True)
+        with open(saved, "w") as f:
+            json.dump(summary, f, indent=1)
+        summaries.append(summary)
     res["speed_limit"] = float(env.plant.cfg.speed_limit)
     res["sac"] = _from_summary(summaries)
     res["sac"]["env_steps_per_seed"] = cfg.sac_steps
@@ -236,6 +259,30 @@ def _change(reduction: float, fewer: str, more: str) -> str:
         return f"{100 * reduction:.0f}% {fewer}"
     ratio = 1 - reduction
     return f"{ratio:.1f}x {more}" if ratio >= 2 else f"{100 * -reduction:.1f}% {more}"
+
+
+def recovery_markdown(res: dict) -> list[str]:
+    """One part's UUB recovery table (Definition 3), a row per method ("—": not tested);
+    no lines if no method has the test."""
+    names = [n for n in LABELS if n in res]
+    if not any(res[n].get("recovery") for n in names):
+        return []
+    lines = ["UUB recovery test (Definition 3): test episodes that start displaced outside "
+             "the bound; recovery steps: until the plant re-enters it for good (over the "
+             "recovered episodes; means over all displaced episodes).", "",
+             "| method | recovered | failed | max recovery steps | mean recovery steps | "
+             "updates | radiated power (W) |", "|---" * 7 + "|"]
+    for n in names:
+        r = res[n].get("recovery")
+        if not r:
+            lines.append(f"| {LABELS[n]} | — | — | — | — | — | — |")
+            continue
+        mx, mean = r["max_recovery_steps"], r["mean_recovery_steps"]
+        lines.append(f"| {LABELS[n]} | {r['recovered']}/{r['episodes']} | {r['failed']} | "
+                     f"{'—' if mx is None else mx} | "
+                     f"{'—' if mean is None else f'{mean:.1f}'} | "
+                     f"{r['mean']['updates']:.1f} | {r['mean']['mean_power_w']:.3g} |")
+    return [*lines, ""]
 
 
 def markdown(results: dict) -> str:
@@ -265,6 +312,7 @@ def markdown(results: dict) -> str:
             lines.append(f"| {label} | " + " | ".join(cells) +
                          f" | {e['failed_episodes']}/{e['test_episodes']} | {budget} |")
         lines.append("")
+        lines += recovery_markdown(res)
         if part == "cartpole" and "margins_vs_model_based" in res:
             mg, pp = res["margins_vs_model_based"], PAPER["cartpole"]
             lines.append(

@@ -92,6 +92,25 @@ def episode_figures(trace: dict, env, out_dir: str, episode: int = 0) -> None:
     plt.close(fig)
 
 
+def recovery_figure(trace: dict, env, path: str, shown: int = 16) -> None:
+    """The UUB recovery test's displaced episodes: C(s) after each step while alive, for
+    the first ``shown`` episodes (C > 0: outside the bound). trace: per-step arrays
+    (E, T, ...) from ``evaluate.run_episodes(..., displaced=True)``."""
+    dt = getattr(env.plant, "dt", getattr(env.plant.cfg, "tau", 1.0))
+    c, alive = trace["constraint"][:shown], trace["alive"][:shown] > 0
+    fig, ax = plt.subplots(figsize=(7, 3))
+    for e in range(len(c)):
+        ax.plot(np.arange(alive[e].sum()) * dt, c[e][alive[e]], lw=0.8)
+    ax.axhline(0.0, color="k", lw=0.6)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("C(s) (> 0: outside the bound)")
+    ax.set_title(f"recovery from displaced starts ({len(c)} episodes)", fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def pareto_front(grid_rows: list[dict], front: list[dict], path: str) -> None:
     """Updates per episode against mean radiated power for every grid point (error bars:
     std over seeds; colour: the weight that varies most, log scale), the Pareto front

@@ -18,7 +18,7 @@ import platform
 import statistics
 import sys
 
-from jaxcsdac.evaluate import EVAL_METRICS
+from jaxcsdac.evaluate import EVAL_METRICS, format_recovery, pool_recovery
 
 
 def results_markdown(run_dir: str) -> str:
@@ -39,6 +39,8 @@ def results_markdown(run_dir: str) -> str:
                  f"**{ev['full_length_episodes']}/{ev['episodes']}**; updates delivered: "
                  f"**{delivered}** (every update delivered in "
                  f"{ev['episodes_all_delivered']}/{ev['episodes']} episodes).")
+    if ev.get("recovery"):
+        lines.append(format_recovery(ev["recovery"]) + " (SPEC §9, Definition 3).")
     if timing:
         lines.append(f"Wall time of the whole command (compile, training, evaluation, "
                      f"figures): **{timing['train_run_wall_s']:.0f} s** on "
@@ -171,6 +173,7 @@ def run_row(run_dir: str) -> dict:
         row.update(seeds=len(rows), over="seeds",
                    failed=sum(r["failed_episodes"] for r in rows),
                    episodes=sum(r["episodes"] for r in rows))
+        row["recovery"] = pool_recovery([r.get("recovery") for r in rows])
     else:
         with open(os.path.join(run_dir, "eval.json")) as f:
             ev = json.load(f)
@@ -179,6 +182,7 @@ def run_row(run_dir: str) -> dict:
         row["last_violation"] = _latest([ev.get("last_violation_step", "n/a")])
         row.update(seeds=1, over="episodes", failed=ev["episodes"] - ev["full_length_episodes"],
                    episodes=ev["episodes"])
+        row["recovery"] = pool_recovery([ev.get("recovery")])
     row["steps"] = tcfg.num_iterations * tcfg.steps_per_iteration
     row["overrides"] = _overrides(tcfg)
     return row
@@ -229,23 +233,38 @@ def run_curves(run_dir: str) -> list[dict]:
     return read_metrics(run_dir)
 
 
+def recovery_cells(recovery: dict | None) -> tuple[str, str]:
+    """(recovered/total, max recovery steps) of a pooled UUB recovery block; "—" for a run
+    without the test, max "none" when no displaced episode recovered."""
+    if recovery is None:
+        return "—", "—"
+    mx = recovery["max_recovery_steps"]
+    return (f"{recovery['recovered']}/{recovery['episodes']}",
+            "none" if mx is None else str(mx))
+
+
 def runs_table_markdown(runs: dict[str, str]) -> str:
     """{label: run_dir} -> a Markdown table, one row per run."""
     cols = (("updates", "{:.1f}"), ("violations", "{:.1f}"), ("episode_length", "{:.0f}"),
             ("control_return", "{:.1f}"), ("final_lambda", "{:.3g}"))
     lines = ["| run | overrides | env steps x seeds | " + " | ".join(c for c, _ in cols)
-             + " | last violation step | failed episodes |", "|---" * (len(cols) + 5) + "|"]
+             + " | last violation step | failed episodes | recovered | max recovery steps |",
+             "|---" * (len(cols) + 7) + "|"]
     for label, run_dir in runs.items():
         r = _read_run(label, run_dir, run_row)
         over = " ".join(f"`{k}={v if isinstance(v, str) else json.dumps(v)}`"
                         for k, v in sorted(r["overrides"].items()))  # as the CLI takes them
         cells = [f"{fmt.format(r[k][0])} ± {fmt.format(r[k][1])}" for k, fmt in cols]
+        recovered, max_steps = recovery_cells(r["recovery"])
         lines.append(f"| {label} | {over or '(defaults)'} | {r['steps']:,} x {r['seeds']} | "
                      + " | ".join(cells) + f" | {r['last_violation']} | "
-                     f"{r['failed']}/{r['episodes']} |")
+                     f"{r['failed']}/{r['episodes']} | {recovered} | {max_steps} |")
     lines += ["", "± over training seeds (each the mean of its test episodes), or over test "
               "episodes for a single seed; `final_lambda`: the last training iteration's; "
-              "last violation step: the latest step (0-based) of any test episode with C > 0."]
+              "last violation step: the latest step (0-based) of any test episode with C > 0; "
+              "recovered: displaced episodes (the UUB recovery test, Definition 3) back "
+              "inside the bound for good by their end, summed over seeds, and the most steps "
+              "one took (—: not tested)."]
     return "\n".join(lines)
 
 

@@ -1,10 +1,25 @@
-"""Test episodes: the per-episode last violation step against the trace it summarizes."""
+"""Test episodes: the per-episode last violation step against the trace it summarizes; the
+UUB recovery test's recovery steps, block, pooling and CLI key."""
+
+import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxcsdac.envs import make_env
-from jaxcsdac.evaluate import run_episodes, summarize
+from jaxcsdac.evaluate import (
+    EVAL_METRICS,
+    evaluate_run,
+    format_table,
+    pool_recovery,
+    recovery_steps,
+    recovery_summary,
+    run_episodes,
+    run_recovery,
+    summarize,
+)
 
 
 def test_last_violation_step_matches_the_trace():
@@ -21,3 +36,146 @@ def test_last_violation_step_matches_the_trace():
 
     calm = {**per, "last_violation_step": np.full(6, -1)}
     assert summarize(calm, env.episode_length)["last_violation_step"] is None
+
+
+# --- the UUB recovery test (SPEC §9, Definition 3) ---
+T = 300  # cart-pole's episode length
+
+
+def test_recovery_steps_on_constructed_episodes():
+    # never left the bound; last C > 0 at step 41; failed at 120 steps; outside on the
+    # last step (299); back inside at the last step (298 was the last outside)
+    length = np.array([T, T, 120, T, T], np.float32)
+    last = np.array([-1, 41, 30, 299, 298], np.int32)
+    np.testing.assert_array_equal(recovery_steps(length, last, T), [0, 42, -1, -1, 299])
+    # the same function inside a jitted program
+    np.testing.assert_array_equal(jax.jit(lambda a, b: recovery_steps(a, b, T))(length, last),
+                                  [0, 42, -1, -1, 299])
+
+    per = {k: np.ones(5) for k in EVAL_METRICS}
+    per.update(episode_length=length, last_violation_step=last, updates=np.arange(5.0))
+    block = recovery_summary(per, T)
+    assert (block["episodes"], block["recovered"], block["failed"]) == (5, 3, 1)
+    assert block["max_recovery_steps"] == 299
+    assert block["mean_recovery_steps"] == pytest.approx((0 + 42 + 299) / 3)
+    assert block["mean"]["updates"] == 2.0  # summarize's mean, over every episode
+    assert [r["recovery_steps"] for r in block["per_episode"]] == [0, 42, -1, -1, 299]
+    assert "per_episode" not in recovery_summary(per, T, rows=False)
+    none = recovery_summary({**per, "episode_length": np.full(5, 10.0)}, T)
+    assert none["recovered"] == 0 and none["max_recovery_steps"] is None
+    assert none["mean_recovery_steps"] is None and none["failed"] == 5
+
+
+def test_pool_recovery_sums_over_seeds():
+    per = {k: np.ones(2) for k in EVAL_METRICS}
+    a = recovery_summary({**per, "episode_length": np.full(2, T),
+                          "last_violation_step": np.array([9, 19])}, T)
+    b = recovery_summary({**per, "episode_length": np.array([T, 5.0]),
+                          "last_violation_step": np.array([59, 3])}, T)
+    pooled = pool_recovery([a, b])
+    assert (pooled["episodes"], pooled["recovered"], pooled["failed"]) == (4, 3, 1)
+    assert pooled["max_recovery_steps"] == 60
+    assert pooled["mean_recovery_steps"] == pytest.approx((10 + 20 + 60) / 3)
+    assert pooled["mean"]["episode_length"] == pytest.approx((3 * T + 5) / 4)
+    assert pool_recovery([a, None]) is None and pool_recovery([]) is None
+
+
+def _hold_zero(env):
+    """Never sends an update: the actuator holds u = 0, the pole falls."""
+    def policy(state, key):
+        return env.random_action(key).replace(beta=jnp.int32(0))
+    return policy
+
+
+def _check_against_trace(per, trace, steps):
+    """recovery_steps r >= 0: C > 0 on step r - 1 and never after; -1: failed or outside
+    on the last step."""
+    c = np.asarray(trace["constraint"])
+    for e, r in enumerate(np.asarray(per["recovery_steps"])):
+        if r >= 0:
+            assert (c[e, r:] <= 0).all() and (r == 0 or c[e, r - 1] > 0), e
+        else:
+            assert per["episode_length"][e] < steps or c[e, -1] > 0, e
+
+
+def test_lqr_recovers_and_holding_zero_fails():
+    from jaxcsdac.baselines import run_model_based_episodes
+
+    env = make_env("cartpole")
+    # LQR (the model-based baseline) pulls the cart back toward x = 0
+    per, trace = run_model_based_episodes(env, jax.random.PRNGKey(1), 4, 0.2, displaced=True)
+    x1 = np.abs(np.asarray(trace["plant_obs"])[:, 0, 0])  # x after the first step
+    assert ((x1 > 1.25) & (x1 < 1.95)).all(), x1  # started at |x0| in [1.3, 1.9]
+    rec = np.asarray(per["recovery_steps"])
+    assert (rec > 0).all() and (rec < 150).all(), rec
+    _check_against_trace(per, trace, T)
+    block = recovery_summary(jax.tree.map(np.asarray, per), T)
+    assert block["recovered"] == 4 and block["failed"] == 0
+    assert block["max_recovery_steps"] == rec.max()
+
+    block, trace = run_recovery(env, _hold_zero(env), 4)
+    assert block["recovered"] == 0 and block["failed"] == 4
+    assert all(r["recovery_steps"] == -1 for r in block["per_episode"])
+
+    # alive to the end but still outside at step 19: not recovered, not failed
+    short = make_env("cartpole", episode_length=20)
+    per, trace = run_model_based_episodes(short, jax.random.PRNGKey(1), 3, 0.2,
+                                          displaced=True)
+    np.testing.assert_array_equal(per["recovery_steps"], [-1, -1, -1])
+    np.testing.assert_array_equal(per["episode_length"], [20, 20, 20])
+    _check_against_trace(per, trace, 20)
+
+
+def test_standard_episodes_ignore_a_training_displaced_fraction():
+    env = make_env("cartpole")
+    trained_wide = make_env("cartpole", displaced_fraction=1.0)
+    policy = _hold_zero(env)
+    key = jax.random.PRNGKey(7)
+    ref, ref_trace = run_episodes(env, policy, key, 4)
+    same, trace = run_episodes(trained_wide, policy, key, 4, displaced=False)
+    assert set(same) == set(ref) and "recovery_steps" not in same
+    for k in ref:
+        np.testing.assert_array_equal(same[k], ref[k], err_msg=k)
+    alive = np.asarray(ref_trace["alive"]) > 0  # past the end, auto-resets differ
+    np.testing.assert_array_equal(np.asarray(trace["plant_obs"])[alive],
+                                  np.asarray(ref_trace["plant_obs"])[alive])
+    displaced, _ = run_episodes(env, policy, key, 4, displaced=True)
+    assert not np.array_equal(displaced["violations"], ref["violations"])
+
+
+def test_evaluate_run_writes_the_recovery_block(tmp_path):
+    from jaxcsdac.train.loop import make_train
+    from jaxcsdac.train.run import resolve_config
+
+    trainer = make_train(resolve_config({"env": "cartpole", "num_envs": 4, "hidden": [8]}))
+    ts = trainer.init(jax.random.PRNGKey(0))
+    summary = evaluate_run(trainer, ts, str(tmp_path), 2, recovery_episodes=3)
+    with open(tmp_path / "eval.json") as f:
+        saved = json.load(f)
+    rec = saved["recovery"]
+    assert rec == summary["recovery"] and saved["episodes"] == 2
+    assert rec["episodes"] == 3 and len(rec["per_episode"]) == 3
+    assert rec["recovered"] + rec["failed"] <= 3 and set(rec["mean"]) == set(EVAL_METRICS)
+    assert (tmp_path / "figures" / "recovery.png").stat().st_size > 0
+    assert "UUB recovery from displaced starts: " in format_table(summary)
+    off = evaluate_run(trainer, ts, None, 2, recovery_episodes=0)
+    assert "recovery" not in off and off["mean"] == summary["mean"]
+    assert "UUB recovery" not in format_table(off)
+
+
+@pytest.mark.parametrize("value", ["-1", "1.5", "true", "abc"])
+def test_cli_validates_recovery_episodes(value, tmp_path, capsys):
+    from jaxcsdac.cli import run_cli
+    from jaxcsdac.evaluate import main
+
+    code = run_cli(main, [f"run_dir={tmp_path}", f"recovery_episodes={value}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "recovery_episodes" in err[0], err
+
+
+def test_cli_lists_recovery_episodes_among_its_keys(tmp_path, capsys):
+    from jaxcsdac.cli import run_cli
+    from jaxcsdac.evaluate import main
+
+    assert run_cli(main, [f"run_dir={tmp_path}", "recovery=3"]) == 2
+    assert "recovery_episodes" in capsys.readouterr().err

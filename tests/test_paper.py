@@ -26,6 +26,10 @@ def test_paper_cartpole_tiny(tmp_path):
     assert set(cp) >= {"csdac", "periodic", "model_based", "margins_vs_model_based"}
     assert cp["csdac"]["updates"]["n"] == 2 and cp["csdac"]["test_episodes"] == 6
     assert cp["model_based"]["over"] == "test episodes"
+    # the UUB recovery test: LQR brings every displaced start back inside the bound
+    rec = cp["model_based"]["recovery"]
+    assert (rec["episodes"], rec["recovered"], rec["failed"]) == (3, 3, 0)
+    assert 0 < rec["max_recovery_steps"] < 300
     # periodic sends an update at every step it is alive
     per = cp["periodic"]
     assert per["updates"]["mean"] == pytest.approx(per["episode_length"]["mean"])
@@ -34,6 +38,8 @@ def test_paper_cartpole_tiny(tmp_path):
     text = readme.read_text()
     assert "old" not in text and "CSDAC against the model-based design" in text
     assert "| periodic (beta = 1) |" in text
+    assert "UUB recovery test (Definition 3)" in text
+    assert f"| model-based disjoint | 3/3 | 0 | {rec['max_recovery_steps']} |" in text
     for fig in ("figures/cartpole_methods.png", "cartpole-csdac/figures/state_response.png",
                 "cartpole-model-based/figures/state_response.png"):
         assert os.path.exists(tmp_path / "paper" / fig), fig
@@ -66,3 +72,12 @@ def test_markdown_reports_ant_rows():
     assert "| CSDAC |" in md and "| SAC (Brax) |" in md and "3/50" in md
     assert "1 seed (± over episodes)" in md
     assert "**Ant, speed limit 0.5 m/s**" in md
+    assert "UUB recovery" not in md  # no method was tested
+
+    ant["sac"]["recovery"] = {"episodes": 50, "recovered": 12, "failed": 30,
+                              "max_recovery_steps": 140, "mean_recovery_steps": 61.25,
+                              "mean": {**{k: v["mean"] for k, v in e.items()},
+                                       "updates": 300.0}}
+    md = markdown({"ant": ant})
+    assert "| SAC (Brax) | 12/50 | 30 | 140 | 61.2 | 300.0 | 1 |" in md
+    assert "| CSDAC | — | — | — | — | — | — |" in md

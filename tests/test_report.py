@@ -103,3 +103,50 @@ def test_compare_draws_labels_with_equals_and_refuses_a_missing_folder(tmp_path)
     assert out.stat().st_size > 0
     with pytest.raises(SystemExit, match="nothing.*not a run folder"):
         main(["compare", str(out), f"x={tmp_path / 'nothing'}"])
+
+
+def _block(recovered, episodes, max_steps):
+    """A pooled-form UUB recovery block as eval.json / grid rows hold it."""
+    return {"episodes": episodes, "recovered": recovered, "failed": episodes - recovered,
+            "max_recovery_steps": max_steps,
+            "mean_recovery_steps": None if max_steps is None else max_steps / 2,
+            "mean": {k: 1.0 for k in EVAL_METRICS}}
+
+
+def test_recovery_columns_sum_over_seeds_and_old_folders_show_a_dash(tmp_path):
+    old = single_run(tmp_path / "old", {}, [300, 300], 1.0)  # eval.json without the block
+    new = single_run(tmp_path / "new", {}, [300, 300], 1.0)
+    ev = json.loads((tmp_path / "new" / "eval.json").read_text())
+    ev["recovery"] = _block(1, 2, 57)
+    (tmp_path / "new" / "eval.json").write_text(json.dumps(ev))
+    seeds = [{"failed_episodes": 0, "final_lambda": 1.0, "recovery": _block(9, 10, 40)},
+             {"failed_episodes": 0, "final_lambda": 1.0, "recovery": _block(7, 10, 85)}]
+    grid = grid_folder(tmp_path / "g", {}, seeds)
+    none = grid_folder(tmp_path / "n", {}, [{"failed_episodes": 0, "final_lambda": 1.0,
+                                            "recovery": _block(0, 10, None)}])
+    assert run_row(old)["recovery"] is None
+    assert run_row(grid)["recovery"]["recovered"] == 16
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- BEGIN results:t -->\n<!-- END results:t -->\n")
+    assert main(["table", str(readme), "t", f"old={old}", f"new={new}", f"grid={grid}",
+                 f"none={none}"]) == 0
+    lines = {line.split(" | ")[0]: line for line in readme.read_text().splitlines()}
+    assert lines["| old"].endswith("| — | — |")
+    assert lines["| new"].endswith("| 1/2 | 57 |")
+    assert lines["| grid"].endswith("| 16/20 | 85 |")
+    assert lines["| none"].endswith("| 0/10 | none |")
+    assert "| recovered | max recovery steps |" in readme.read_text()
+
+
+def test_results_markdown_adds_the_recovery_line_when_tested(tmp_path):
+    from jaxcsdac.report import results_markdown
+
+    ev = {"episodes": 2, "mean": {k: 1.0 for k in EVAL_METRICS},
+          "std": {k: 0.0 for k in EVAL_METRICS}, "delivery_ratio": 1.0,
+          "full_length_episodes": 2, "episodes_all_delivered": 2}
+    (tmp_path / "eval.json").write_text(json.dumps(ev))
+    assert "UUB recovery" not in results_markdown(str(tmp_path))
+    (tmp_path / "eval.json").write_text(json.dumps({**ev, "recovery": _block(3, 4, 61)}))
+    md = results_markdown(str(tmp_path))
+    assert "UUB recovery from displaced starts: 3/4 recovered (recovery steps: max 61, " \
+           "mean 30.5); 1 failed" in md

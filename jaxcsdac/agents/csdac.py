@@ -53,6 +53,9 @@ class AgentConfig:
     lambda_min_samples: int = 32  # no lambda step while Lambda holds fewer samples
     lambda_max: float = 100.0
     periodic: bool = False  # beta = 1 at every step (the time-triggered baseline)
+    # pi_H0 sees beta[k-1] (the paper's S^H0); false hides it from the trigger, which then
+    # decides on the plant state and the held input alone (no exact-alternation shortcut)
+    trigger_prev_beta: bool = True
     power_init: float = 0.6  # initial mean unit power level (0.6: about +2 dBm)
     u_log_std: float = -0.5
     power_log_std: float = -3.0
@@ -121,6 +124,14 @@ class CSDACAgent:
         return self.nets.init(key)
 
     # --- the four policies ---
+    def trigger_logits(self, params: dict, obs0: jax.Array) -> jax.Array:
+        """pi_H0's two logits; s^0 = (plant obs, beta[k-1], u_held), beta[k-1] zeroed
+        unless ``trigger_prev_beta``."""
+        if not self.cfg.trigger_prev_beta:
+            col = self.sizes.base_obs - self.sizes.control - 1
+            obs0 = obs0.at[..., col].set(0.0)
+        return self.nets.base_policy.apply(params["pi_h0"], obs0)
+
     def _control_input(self, obs0, beta):
         return jnp.concatenate([obs0, jnp.asarray(beta, obs0.dtype)[..., None]], -1)
 
@@ -136,7 +147,7 @@ class CSDACAgent:
         """The cascade for one env (vmap it): beta, then u, then A given beta, then P."""
         nets = self.nets
         kb, ku, ka, kp = jax.random.split(key, 4)
-        logits0 = nets.base_policy.apply(params["pi_h0"], obs0)
+        logits0 = self.trigger_logits(params, obs0)
         if self.cfg.periodic:
             beta = jnp.int32(1)
         elif deterministic:
@@ -192,7 +203,7 @@ class CSDACAgent:
         """Gamma(s) = E_{beta ~ pi_H0, u ~ pi_L0} Gamma_C(s, beta, u): beta = 0 keeps the held
         input; beta = 1 sends a reparameterized u. Differentiable in both actors."""
         nets = self.nets
-        probs = jax.nn.softmax(nets.base_policy.apply(params["pi_h0"], obs0))
+        probs = jax.nn.softmax(self.trigger_logits(params, obs0))
         ones = jnp.ones(obs0.shape[:-1], jnp.int32)
         mean_u, log_std_u = nets.control_policy.apply(
             params["pi_l0"], self._control_input(obs0, ones))
@@ -214,7 +225,7 @@ class CSDACAgent:
         cfg, nets = self.cfg, self.nets
         # Base module: PPO for pi_H0 and pi_L0 on the shared advantage.
         adv0 = ppo.normalize(mb.adv0)
-        logits0 = nets.base_policy.apply(params["pi_h0"], mb.obs0)
+        logits0 = self.trigger_logits(params, mb.obs0)
         logp_h0 = ppo.categorical_log_prob(logits0, mb.beta)
         loss_h0, clip_h0 = ppo.clipped_surrogate(logp_h0, mb.logp_h0, adv0, cfg.clip_eps)
         ent_h0 = ppo.categorical_entropy(logits0).mean()

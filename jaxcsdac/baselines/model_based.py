@@ -75,8 +75,9 @@ class ETCEnv:
     def episode_length(self) -> int:
         return self.env.episode_length
 
-    def reset(self, key: jax.Array, weights: Weights | None = None) -> ETCState:
-        s = self.env.reset(key, weights)
+    def reset(self, key: jax.Array, weights: Weights | None = None,
+              displaced: bool | jax.Array | None = None) -> ETCState:
+        s = self.env.reset(key, weights, displaced=displaced)
         return ETCState(env=s, x_sent=jnp.zeros_like(s.plant_obs))
 
     def step(self, state: ETCState, action: ICPSAction) -> ETCState:
@@ -125,9 +126,11 @@ def model_based_policy(env: ICPSEnv, k: jax.Array, sigma: float,
 
 def run_model_based_episodes(env: ICPSEnv, key: jax.Array, episodes: int, sigma: float,
                              k: jax.Array | None = None, weights: Weights | None = None,
-                             allocation: AllocationConfig | None = None):
+                             allocation: AllocationConfig | None = None,
+                             displaced: bool = False):
     """``episodes`` test episodes of the baseline; outputs exactly ``evaluate.run_episodes``'
-    (per-episode metrics {name: (E,)}, per-step trace {name: (E, T, ...)}).
+    (per-episode metrics {name: (E,)}, per-step trace {name: (E, T, ...)}); ``displaced``:
+    the UUB recovery test's displaced starts, as ``run_episodes``'.
 
     k: (1, 4) LQR gain; None: ``model_based_gain(env)`` with the default ``LQRConfig``."""
     # Imported here: evaluation sits above the baselines (SPEC §2), and may import them.
@@ -135,4 +138,4 @@ def run_model_based_episodes(env: ICPSEnv, key: jax.Array, episodes: int, sigma:
 
     k = model_based_gain(env) if k is None else k
     policy = model_based_policy(env, k, sigma, allocation)
-    return run_episodes(ETCEnv(env), policy, key, episodes, weights)
+    return run_episodes(ETCEnv(env), policy, key, episodes, weights, displaced)

@@ -174,14 +174,24 @@ class GridPrograms:
 
     @functools.cached_property
     def evaluate(self):
-        from jaxcsdac.evaluate import EVAL_SEED, agent_policy, episode_rollouts
+        from jaxcsdac.evaluate import (
+            EVAL_SEED,
+            RECOVERY_SEED,
+            agent_policy,
+            episode_rollouts,
+            recovery_rollouts,
+        )
 
         trainer, episodes = self.trainer, self.eval_episodes
 
         def one(ts, weights):
+            """The standard test episodes' metrics {name: (E,)}, and under "recovery" the
+            displaced episodes' of the UUB recovery test."""
             policy = agent_policy(trainer, ts, deterministic=True)
             per, _ = episode_rollouts(trainer.env, policy, jax.random.PRNGKey(EVAL_SEED),
                                       episodes, weights)
+            per["recovery"] = recovery_rollouts(
+                trainer.env, policy, jax.random.PRNGKey(RECOVERY_SEED), episodes, weights)
             return per
 
         return sharded(one, self.mesh)
@@ -208,8 +218,10 @@ def train_grid_batch(programs: GridPrograms, points: Sequence[GridPoint],
 # --- the run folder ---
 def _point_row(point: GridPoint, index: int, per: dict, rows: list[dict],
                episode_length: int, diverged: str | None) -> dict:
-    from jaxcsdac.evaluate import EVAL_METRICS, summarize
+    from jaxcsdac.evaluate import EVAL_METRICS, recovery_summary, summarize
 
+    per = dict(per)
+    recovery = per.pop("recovery", None)
     summary = summarize(per, episode_length)
     row = {"point": index, **dataclasses.asdict(point),
            "episodes": summary["episodes"],
@@ -221,6 +233,11 @@ def _point_row(point: GridPoint, index: int, per: dict, rows: list[dict],
     for k in EVAL_METRICS:
         v = summary["mean"][k]
         row[k] = v if math.isfinite(v) else None
+    if recovery is not None:
+        block = recovery_summary(recovery, episode_length, rows=False)
+        block["mean"] = {k: (v if math.isfinite(v) else None)
+                         for k, v in block["mean"].items()}
+        row["recovery"] = block
     return row
 
 
@@ -439,7 +456,7 @@ def _run_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint]
     per = jax.tree.map(np.asarray, per)
     out = []
     for slot, i in enumerate(idx):
-        per_i = {k: v[slot] for k, v in per.items()}
+        per_i = jax.tree.map(lambda v, s=slot: v[s], per)
         out.append(_point_row(points[slot], i, per_i, history[slot],
                               trainer.env.episode_length, _divergence(history[slot])))
     return out
