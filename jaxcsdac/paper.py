@@ -49,6 +49,8 @@ class PaperConfig:
     sac_steps: int = 200_000
     sac_seeds: int = 1
     sigma: float = 0.2  # the event trigger's threshold of the model-based baseline
+    # cart-pole: also train the Lyapunov ablations (lambda = 0; the paper's literal form)
+    ablations: bool = True
     parts: tuple[str, ...] = PARTS
     readme: str | None = None
     block: str = "paper"  # the README block (``results:BLOCK``) and docs/ figure prefix
@@ -63,6 +65,7 @@ class PaperConfig:
             check_positive_int(k, getattr(self, k))
         check_range("sigma", self.sigma, 0.0, None, low_open=True)
         check_type("resume", self.resume, bool)
+        check_type("ablations", self.ablations, bool)
         check_type("block", self.block, str)
         if not self.block or not all(c.isalnum() or c in "-_" for c in self.block):
             raise ConfigError(f"block: expected letters, digits, '-' or '_', got {self.block!r}")
@@ -102,6 +105,7 @@ def _from_seed_rows(rows: list[dict], episodes: int) -> dict:
     out["failed_episodes"] = int(sum(r["failed_episodes"] for r in rows))
     out["test_episodes"] = int(episodes * len(rows))
     out["over"] = "training seeds"
+    out["final_lambda"] = _stats([r.get("final_lambda") for r in rows])
     out["recovery"] = _recovery([r.get("recovery") for r in rows])
     return out
 
@@ -175,6 +179,11 @@ def run_cartpole(cfg: PaperConfig) -> dict:
     common = {"env": "cartpole", "total_env_steps": cfg.cartpole_steps}
     res["csdac"], csdac_dir = _train_seeds(cfg, "cartpole-csdac", common, cfg.seeds)
     _point_figures(csdac_dir)
+    if cfg.ablations:  # the same seeds with the stability term off, and in the paper's form
+        res["csdac_lambda0"], _ = _train_seeds(cfg, "cartpole-lambda0",
+                                               {**common, "lyapunov": False}, cfg.seeds)
+        res["csdac_paper_form"], _ = _train_seeds(
+            cfg, "cartpole-paper-form", {**common, "lyapunov_form": "paper"}, cfg.seeds)
     res["periodic"], periodic_dir = _train_seeds(cfg, "cartpole-periodic",
                                                  {**common, "periodic": True}, cfg.seeds)
     env = make_env("cartpole")
@@ -243,8 +252,9 @@ def run_ant(cfg: PaperConfig) -> dict:
 
 
 # --- the table and figures ---
-LABELS = {"csdac": "CSDAC", "periodic": "periodic (beta = 1)",
-          "model_based": "model-based disjoint", "csdac_lambda0": "CSDAC, lambda = 0",
+LABELS = {"csdac": "CSDAC", "csdac_lambda0": "CSDAC, lambda = 0",
+          "csdac_paper_form": "CSDAC, the paper's Lyapunov form",
+          "periodic": "periodic (beta = 1)", "model_based": "model-based disjoint",
           "sac": "SAC (Brax)"}
 COLUMNS = (("updates", "updates", "{:.1f}"), ("delivered_updates", "delivered", "{:.1f}"),
            ("mean_power_w", "radiated power (W)", "{:.3g}"),

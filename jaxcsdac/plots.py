@@ -31,9 +31,11 @@ def learning_curves(rows: list[dict], path: str, keys=None) -> None:
 
 
 def compare_curves(runs: dict[str, list[dict]], path: str, keys=None) -> None:
-    """Learning curves of several runs side by side ({label: metrics rows}); ``delta``'s
-    sign says whether the decrease condition held (< 0), which lambda follows."""
-    keys = keys or ["return", "violations", "updates_per_episode", "lambda", "delta"]
+    """Learning curves of several runs side by side ({label: metrics rows}). The sign of
+    ``contraction_e`` (the contraction form's decrease estimate, every form logs it) or of
+    ``delta`` (the paper form's) says whether the decrease condition held (< 0)."""
+    keys = keys or ["return", "violations", "updates_per_episode", "lambda",
+                    "contraction_e", "delta"]
     fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.9 * len(keys)), sharex=True)
     for label, rows in runs.items():
         steps = np.array([r["env_steps"] for r in rows], float)

@@ -221,16 +221,22 @@ def _read_run(label: str, run_dir: str, read):
         raise SystemExit(f"error: {label}={run_dir}: {e}") from None
 
 
-def run_curves(run_dir: str) -> list[dict]:
-    """A run's metrics rows; a grid folder's first point."""
-    from jaxcsdac.train.grid import point_metrics
+def run_curves(run_dir: str) -> dict[str, list[dict]]:
+    """A run's metrics rows as {"": rows}; a grid folder's, one entry per point
+    ({"seed S": rows}, with the weights in the name where they differ)."""
+    from jaxcsdac.train.grid import point_metrics, read_point_rows
     from jaxcsdac.train.records import read_metrics
     from jaxcsdac.train.run import load_config
 
     load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
-    if os.path.exists(os.path.join(run_dir, "grid.yaml")):
-        return point_metrics(run_dir)
-    return read_metrics(run_dir)
+    if not os.path.exists(os.path.join(run_dir, "grid.yaml")):
+        return {"": read_metrics(run_dir)}
+    points = read_point_rows(run_dir)
+    if not points:  # an unfinished grid: its first point's log
+        return {"": point_metrics(run_dir)}
+    weights = {k for k in ("mu1", "mu2", "mu3") if len({p[k] for p in points}) > 1}
+    return {" ".join([f"seed {p['seed']}"] + [f"{k}={p[k]:g}" for k in sorted(weights)]):
+            point_metrics(run_dir, p["point"]) for p in points}
 
 
 def recovery_cells(recovery: dict | None) -> tuple[str, str]:
@@ -282,8 +288,11 @@ def main(argv: list[str]) -> int:
         from jaxcsdac.plots import compare_curves
 
         runs = labelled_runs(argv[2:])
-        compare_curves({k: _read_run(k, v, run_curves) for k, v in runs.items()},
-                       argv[1])
+        curves = {}
+        for label, run_dir in runs.items():
+            for sub, rows in _read_run(label, run_dir, run_curves).items():
+                curves[f"{label} {sub}".strip()] = rows
+        compare_curves(curves, argv[1])
         return 0
     if argv and argv[0] == "table" and len(argv) >= 4:
         readme, name = argv[1], argv[2]

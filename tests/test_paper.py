@@ -23,7 +23,10 @@ def test_paper_cartpole_tiny(tmp_path):
                       train=TINY_TRAIN)
     res = run_paper(cfg)
     cp = res["cartpole"]
-    assert set(cp) >= {"csdac", "periodic", "model_based", "margins_vs_model_based"}
+    assert set(cp) >= {"csdac", "csdac_lambda0", "csdac_paper_form", "periodic",
+                       "model_based", "margins_vs_model_based"}
+    # the ablations: lambda fixed at 0; the paper form's lambda moved by its dual steps
+    assert cp["csdac_lambda0"]["final_lambda"]["mean"] == 0.0
     assert cp["csdac"]["updates"]["n"] == 2 and cp["csdac"]["test_episodes"] == 6
     assert cp["model_based"]["over"] == "test episodes"
     # the UUB recovery test: LQR brings every displaced start back inside the bound
@@ -38,6 +41,7 @@ def test_paper_cartpole_tiny(tmp_path):
     text = readme.read_text()
     assert "old" not in text and "CSDAC against the model-based design" in text
     assert "| periodic (beta = 1) |" in text
+    assert "| CSDAC, lambda = 0 |" in text and "| CSDAC, the paper's Lyapunov form |" in text
     assert "UUB recovery test (Definition 3)" in text
     assert f"| model-based disjoint | 3/3 | 0 | {rec['max_recovery_steps']} |" in text
     for fig in ("figures/cartpole_methods.png", "cartpole-csdac/figures/state_response.png",

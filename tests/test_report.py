@@ -49,7 +49,7 @@ def test_rows_single_and_grid(tmp_path):
     r = run_row(one)
     assert r["episode_length"] == (250.0, 0.0) and r["final_lambda"] == (2.5, 0.0)
     assert (r["failed"], r["episodes"], r["seeds"]) == (1, 4, 1)
-    grid = grid_folder(tmp_path / "g", {"periodic": True, "value_loss": "squared"}, [
+    grid = grid_folder(tmp_path / "g", {"periodic": True, "value_loss": "abs"}, [
         {"violations": 2.0, "final_lambda": 1.0, "failed_episodes": 0,
          "last_violation_step": 17},
         {"violations": 6.0, "final_lambda": 3.0, "failed_episodes": 4,
@@ -65,7 +65,7 @@ def test_rows_single_and_grid(tmp_path):
     text = readme.read_text()
     assert "old" not in text
     assert "| single | (defaults) |" in text
-    assert "| lambda = 0 | `periodic=true` `value_loss=squared` |" in text
+    assert "| lambda = 0 | `periodic=true` `value_loss=abs` |" in text
     assert "4.0 ± 2.0" in text and "4/20" in text
 
 

@@ -47,11 +47,11 @@ class AgentConfig:
     lyapunov_discount: float = 0.99  # gamma of the discounted cost (the cost critic's)
     lambda_init: float = 1.0
     lambda_lr: float = 0.05  # paper form: dual ascent on Delta, in log space
-    lambda_ki: float = 0.2  # contraction form: the PI's integral gain, per iteration
-    lambda_kp: float = 0.5  # and its proportional gain on the moving average of e
+    lambda_ki: float = 0.05  # contraction form: the PI's integral gain, per iteration
+    lambda_kp: float = 0.1  # and its proportional gain on the moving average of e
     lambda_ema: float = 0.1  # that average's rate
     lambda_min_samples: int = 32  # no lambda step while Lambda holds fewer samples
-    lambda_max: float = 100.0
+    lambda_max: float = 10.0
     periodic: bool = False  # beta = 1 at every step (the time-triggered baseline)
     # pi_H0 sees beta[k-1] (the paper's S^H0); false hides it from the trigger, which then
     # decides on the plant state and the held input alone (no exact-alternation shortcut)
