@@ -148,9 +148,22 @@ def run_overrides(run_dir: str) -> dict:
 def _overrides(cfg) -> dict:
     from jaxcsdac.train.run import resolve_config
 
-    default = resolve_config({"env": cfg.env}).to_flat()
-    return {k: v for k, v in cfg.to_flat().items()
+    default = _resolved_flat(resolve_config({"env": cfg.env}))
+    return {k: v for k, v in _resolved_flat(cfg).items()
             if k not in _NOT_OVERRIDES and default.get(k) != v}
+
+
+def _resolved_flat(cfg) -> dict:
+    """A config's flat keys with every env key's value, not only those it set: an env key
+    whose default moved since a run still shows as that run's override."""
+    import dataclasses
+
+    from jaxcsdac.envs import env_configs
+
+    env = {}
+    for part in env_configs(cfg.env, **cfg.env_kwargs):
+        env.update(dataclasses.asdict(part))
+    return {**env, **cfg.to_flat()}
 
 
 def run_row(run_dir: str) -> dict:

@@ -9,7 +9,7 @@ learning_rate: 0.0003
 log_every: 20
 mu1: 0.3
 # chosen by measurement across seeds (docs/stability.md): the squared value loss, a trigger
-# that does not see beta[k-1] (no exact-alternation lock-in), one reset in ten displaced
+# that does not see beta[k-1] (no exact-alternation lock-in), one reset in four displaced
 value_loss: squared
 trigger_prev_beta: false
-displaced_fraction: 0.1
+displaced_fraction: 0.25
