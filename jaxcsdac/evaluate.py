@@ -2,7 +2,7 @@
 their mean and std, and the figures. Any policy over the env state can be evaluated the
 same way (the trained CSDAC agent, or a baseline).
 
-The UUB recovery test (SPEC §9, Definition 3): ``recovery_episodes`` more episodes that
+The UUB recovery test (the paper's Definition 3): ``recovery_episodes`` more episodes that
 start displaced outside the constraint's bound, each recording ``recovery_steps``, the steps
 until the plant re-enters the bound for good (-1: it failed or ended outside).
 

@@ -421,8 +421,10 @@ def run_paper(cfg: PaperConfig) -> dict:
             text = f.read()
         with open(cfg.readme, "w") as f:
             f.write(replace_block(text, cfg.block, md))
-        docs = os.path.join(os.path.dirname(os.path.abspath(cfg.readme)), "docs")
-        for name in FIGURES:  # the figures the README shows, as docs/BLOCK_NAME.png
+        here = os.path.dirname(os.path.abspath(cfg.readme))
+        # a page inside docs/ keeps its figures beside it, the README in its docs/
+        docs = here if os.path.basename(here) == "docs" else os.path.join(here, "docs")
+        for name in FIGURES:  # the figures the page shows, as docs/BLOCK_NAME.png
             src = os.path.join(cfg.out, "figures", name)
             if os.path.isdir(docs) and os.path.exists(src):
                 shutil.copy(src, os.path.join(docs, f"{cfg.block}_{name}"))

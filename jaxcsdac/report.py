@@ -40,7 +40,7 @@ def results_markdown(run_dir: str) -> str:
                  f"**{delivered}** (every update delivered in "
                  f"{ev['episodes_all_delivered']}/{ev['episodes']} episodes).")
     if ev.get("recovery"):
-        lines.append(format_recovery(ev["recovery"]) + " (SPEC §9, Definition 3).")
+        lines.append(format_recovery(ev["recovery"]) + " (the paper's Definition 3).")
     if timing:
         lines.append(f"Wall time of the whole command (compile, training, evaluation, "
                      f"figures): **{timing['train_run_wall_s']:.0f} s** on "

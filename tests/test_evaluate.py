@@ -38,7 +38,7 @@ def test_last_violation_step_matches_the_trace():
     assert summarize(calm, env.episode_length)["last_violation_step"] is None
 
 
-# --- the UUB recovery test (SPEC §9, Definition 3) ---
+# --- the UUB recovery test (the paper's Definition 3) ---
 T = 300  # cart-pole's episode length
 
 
