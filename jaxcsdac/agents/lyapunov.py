@@ -69,7 +69,7 @@ def lambda_step(
 
 # --- the contraction form: the decrease condition as a scale-free estimate over the rollout,
 # lambda by a PI step on it, Gamma_C as a cost critic (a deviation from eq. stability, whose
-# batch mean telescopes on on-policy samples; see docs/design.md)
+# batch mean telescopes on on-policy samples; see docs/stability.md)
 
 
 @struct.dataclass
