@@ -151,17 +151,14 @@ def summarize(per_episode: dict, episode_length: int) -> dict:
 
 def recovery_summary(per_episode: dict, episode_length: int, rows: bool = True) -> dict:
     """The eval.json ``recovery`` block of the UUB recovery test (Definition 3) from the
-    displaced episodes' per-episode metrics {name: (E,)} (``recovery_rollouts``; without
-    ``recovery_steps``, it is derived from episode_length and last_violation_step):
+    displaced episodes' per-episode metrics {name: (E,)} (``recovery_rollouts``; recovery
+    steps derived from episode_length and last_violation_step, as the rollout does):
     episodes, recovered, failed (ended before ``episode_length``), max and mean
     recovery_steps over the recovered episodes (None if none recovered), the mean of the
     usual metrics (``summarize``'s) and, with ``rows``, per_episode rows with
     recovery_steps (-1: not recovered). Pure: numpy in, JSON-ready dict out."""
-    if "recovery_steps" in per_episode:
-        rec = np.asarray(per_episode["recovery_steps"], np.int64)
-    else:
-        rec = recovery_steps(np.asarray(per_episode["episode_length"]),
-                             np.asarray(per_episode["last_violation_step"]), episode_length)
+    rec = recovery_steps(np.asarray(per_episode["episode_length"]),
+                         np.asarray(per_episode["last_violation_step"]), episode_length)
     usual = summarize(per_episode, episode_length)
     ok = rec >= 0
     out = {

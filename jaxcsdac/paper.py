@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from jaxcsdac.config import ConfigError, check_positive_int, check_range, check_type
+from jaxcsdac.evaluate import pool_recovery
 
 TABLE_METRICS = ("updates", "delivered_updates", "mean_power_w", "mean_bs_power_w",
                  "violations", "episode_length", "control_return", "network_return",
@@ -106,16 +107,8 @@ def _from_seed_rows(rows: list[dict], episodes: int) -> dict:
     out["test_episodes"] = int(episodes * len(rows))
     out["over"] = "training seeds"
     out["final_lambda"] = _stats([r.get("final_lambda") for r in rows])
-    out["recovery"] = _recovery([r.get("recovery") for r in rows])
+    out["recovery"] = pool_recovery([r.get("recovery") for r in rows])
     return out
-
-
-def _recovery(blocks: list[dict | None]) -> dict | None:
-    """A method's UUB recovery entry: the seeds' blocks pooled (``evaluate.pool_recovery``,
-    None where a seed has none)."""
-    from jaxcsdac.evaluate import pool_recovery
-
-    return pool_recovery(blocks)
 
 
 def _from_summary(summaries: list[dict]) -> dict:
@@ -131,7 +124,7 @@ def _from_summary(summaries: list[dict]) -> dict:
     out["failed_episodes"] = int(sum(s["episodes"] - s["full_length_episodes"]
                                      for s in summaries))
     out["test_episodes"] = int(sum(s["episodes"] for s in summaries))
-    out["recovery"] = _recovery([s.get("recovery") for s in summaries])
+    out["recovery"] = pool_recovery([s.get("recovery") for s in summaries])
     return out
 
 
