@@ -10,7 +10,11 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from jaxcsdac.config import ConfigError
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.override_parser.types import OverrideType
+from hydra.errors import HydraException
+
+from jaxcsdac.config import ConfigError, JaxcsdacError
 
 MAX_POINTS = 10_000  # the most values one logspace/linspace may give
 MAX_DEPTH = 32  # the deepest nesting of brackets an argument may have
@@ -61,8 +65,6 @@ def _depth(text: str) -> int:
 
 
 def _parser():
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
     parser = OverridesParser.create()
     # Value functions for grid axes, beside Hydra's own (which are sweeps and refused here).
     for func in (logspace, linspace):
@@ -89,9 +91,6 @@ def _typed(func: Callable) -> Callable:
 def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
     """['a=1', 'b=[1,2]', 'c=x'] -> {'a': 1, 'b': [1, 2], 'c': 'x'} (Hydra's grammar, plus
     ``logspace(a,b,n)`` and ``linspace(a,b,n)`` list values for grid axes)."""
-    from hydra.core.override_parser.types import OverrideType
-    from hydra.errors import HydraException
-
     parser = _parser()
     out: dict[str, Any] = {}
     for arg in argv:
@@ -130,13 +129,14 @@ def _plain(value: Any) -> Any:
 
 
 def run_cli(main: Callable[[list[str]], int | None], argv: Sequence[str] | None = None) -> int:
-    """Runs ``main``; a ConfigError (or Ctrl-C) becomes one line on stderr and an exit code."""
+    """Runs ``main``; a ``JaxcsdacError`` (or Ctrl-C) becomes one line on stderr and an exit
+    code: 2 for a configuration error, 1 for a run that cannot go on."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         return int(main(argv) or 0)
-    except ConfigError as e:
+    except JaxcsdacError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return e.exit_code
     except KeyboardInterrupt:
         print("interrupted: resume with resume=true and the same run_dir", file=sys.stderr)
         return 130

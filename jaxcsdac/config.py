@@ -19,8 +19,20 @@ from typing import Any
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 
 
-class ConfigError(ValueError):
+class JaxcsdacError(Exception):
+    """An error a user can act on: a CLI prints its one line and exits with ``exit_code``."""
+
+    exit_code = 1
+
+
+class ConfigError(JaxcsdacError, ValueError):
     """A configuration value is unknown, of the wrong type or out of range."""
+
+    exit_code = 2
+
+
+class RunError(JaxcsdacError):
+    """A run cannot go on: its training diverged, or no checkpoint of it can be read."""
 
 
 def _is_number(value: Any) -> bool:

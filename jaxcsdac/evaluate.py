@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcsdac import plots
+from jaxcsdac.cli import parse_overrides, run_cli
 from jaxcsdac.config import ConfigError, check_positive_int, check_type
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights
 from jaxcsdac.envs.icps import ICPSState
@@ -30,6 +32,8 @@ from jaxcsdac.train.loop import (
     episode_increments,
     episode_summary,
 )
+from jaxcsdac.train.records import read_metrics
+from jaxcsdac.train.run import load_run
 
 Policy = Callable[[ICPSState, jax.Array], ICPSAction]
 EVAL_METRICS = ("episode_length", "updates", "delivered_updates", "violations",
@@ -41,7 +45,6 @@ RECOVERY_SEED = 54321  # the displaced episodes' key: other initial states than 
 
 def agent_policy(trainer: Trainer, ts: TrainState, deterministic: bool = True) -> Policy:
     """The trained cascade as a policy over one env state."""
-
     def policy(state: ICPSState, key: jax.Array) -> ICPSAction:
         o0 = ts.obs0_stats.normalize(state.obs.base, trainer.cfg.normalize_obs)
         o1 = ts.obs1_stats.normalize(state.obs.first, trainer.cfg.normalize_obs)
@@ -52,7 +55,7 @@ def agent_policy(trainer: Trainer, ts: TrainState, deterministic: bool = True) -
 
 
 def run_episodes(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
-                 weights: Weights | None = None, displaced: bool = False):
+                 weights: Weights, displaced: bool = False):
     """Runs ``episodes`` episodes in parallel, each until it ends or reaches the episode
     length. Returns (per-episode metrics {name: (E,)}, per-step trace {name: (E, T, ...)}).
     ``displaced``: every episode starts outside the bound (the UUB recovery test), and the
@@ -62,7 +65,7 @@ def run_episodes(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
 
 
 def episode_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
-                     weights: Weights | None = None, displaced: bool = False):
+                     weights: Weights, displaced: bool = False):
     """The pure (traceable, vmappable) body of ``run_episodes``."""
     steps = env.episode_length
 
@@ -114,7 +117,7 @@ def recovery_steps(episode_length, last_violation_step, steps: int):
 
 
 def recovery_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int,
-                      weights: Weights | None = None) -> dict:
+                      weights: Weights) -> dict:
     """The displaced episodes of the UUB recovery test, pure (traceable, vmappable, as
     ``episode_rollouts``): per-episode metrics {name: (E,)} with ``recovery_steps``; the
     trace is dropped (under jit, what is unused is not computed). key:
@@ -198,7 +201,7 @@ def pool_recovery(blocks: list[dict | None]) -> dict | None:
     }
 
 
-def run_recovery(env: ICPSEnv, policy: Policy, episodes: int, weights: Weights | None = None,
+def run_recovery(env: ICPSEnv, policy: Policy, episodes: int, weights: Weights,
                  seed: int = RECOVERY_SEED) -> tuple[dict, dict]:
     """The UUB recovery test of one policy, jitted: (``recovery_summary``'s block, the
     displaced episodes' trace {name: (E, T, ...)}). The same for every method."""
@@ -256,7 +259,6 @@ def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes
     if run_dir is not None:
         with open(os.path.join(run_dir, "eval.json"), "w") as f:
             json.dump(summary, f, indent=1)
-        from jaxcsdac import plots
 
         figs = os.path.join(run_dir, "figures")
         os.makedirs(figs, exist_ok=True)
@@ -271,10 +273,6 @@ def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes
 
 
 def main(argv: list[str]) -> int:
-    from jaxcsdac.cli import parse_overrides
-    from jaxcsdac.train.records import read_metrics
-    from jaxcsdac.train.run import load_run
-
     args = parse_overrides(argv)
     known = ("run_dir", "episodes", "recovery_episodes", "deterministic", "seed")
     unknown = set(args) - set(known)
@@ -302,8 +300,6 @@ def main(argv: list[str]) -> int:
 
 
 def entry() -> None:
-    from jaxcsdac.cli import run_cli
-
     raise SystemExit(run_cli(main))
 
 

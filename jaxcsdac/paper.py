@@ -17,13 +17,32 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import time
 
+import jax
 import numpy as np
 
+from jaxcsdac import plots
+from jaxcsdac.baselines import run_model_based_episodes
+from jaxcsdac.cli import parse_overrides, run_cli
 from jaxcsdac.config import ConfigError, check_positive_int, check_range, check_type
-from jaxcsdac.evaluate import pool_recovery
+from jaxcsdac.envs import make_env
+from jaxcsdac.evaluate import (
+    EVAL_SEED,
+    RECOVERY_SEED,
+    agent_policy,
+    pool_recovery,
+    recovery_summary,
+    run_episodes,
+    run_recovery,
+    summarize,
+)
+from jaxcsdac.report import replace_block
+from jaxcsdac.sweep import grid_run
+from jaxcsdac.train.grid import GridConfig, load_grid_point, point_metrics
+from jaxcsdac.train.run import resolve_config
 
 TABLE_METRICS = ("updates", "delivered_updates", "mean_power_w", "mean_bs_power_w",
                  "violations", "episode_length", "control_return", "network_return",
@@ -130,8 +149,6 @@ def _from_summary(summaries: list[dict]) -> dict:
 
 def _train_seeds(cfg: PaperConfig, name: str, overrides: dict,
                  seeds: int) -> tuple[dict, str]:
-    from jaxcsdac.train.grid import GridConfig, grid_run
-    from jaxcsdac.train.run import resolve_config
 
     run_dir = os.path.join(cfg.out, name)
     tcfg = resolve_config({**overrides, **cfg.train, "run_dir": run_dir,
@@ -146,12 +163,6 @@ def _train_seeds(cfg: PaperConfig, name: str, overrides: dict,
 
 def _point_figures(run_dir: str) -> None:
     """The test-episode figures (Figs. 4-12 in kind) of a grid run's first seed."""
-    import jax
-
-    from jaxcsdac import plots
-    from jaxcsdac.evaluate import EVAL_SEED, agent_policy, run_episodes
-    from jaxcsdac.train.grid import load_grid_point
-
     trainer, ts, _ = load_grid_point(run_dir, 0)
     _, trace = run_episodes(trainer.env, agent_policy(trainer, ts),
                             jax.random.PRNGKey(EVAL_SEED), 4, trainer.default_hparams())
@@ -161,13 +172,6 @@ def _point_figures(run_dir: str) -> None:
 
 
 def run_cartpole(cfg: PaperConfig) -> dict:
-    import jax
-
-    from jaxcsdac import plots
-    from jaxcsdac.baselines import run_model_based_episodes
-    from jaxcsdac.envs import make_env
-    from jaxcsdac.evaluate import EVAL_SEED, RECOVERY_SEED, recovery_summary, summarize
-
     res = {}
     common = {"env": "cartpole", "total_env_steps": cfg.cartpole_steps}
     res["csdac"], csdac_dir = _train_seeds(cfg, "cartpole-csdac", common, cfg.seeds)
@@ -179,14 +183,17 @@ def run_cartpole(cfg: PaperConfig) -> dict:
             cfg, "cartpole-paper-form", {**common, "lyapunov_form": "paper"}, cfg.seeds)
     res["periodic"], periodic_dir = _train_seeds(cfg, "cartpole-periodic",
                                                  {**common, "periodic": True}, cfg.seeds)
-    env = make_env("cartpole")
+    # the env and reward weights the CSDAC runs trained with (the trainer owns mu1..mu3)
+    tcfg = resolve_config({**common, **cfg.train})
+    env, weights = make_env("cartpole", **tcfg.env_kwargs), tcfg.weights
     t0 = time.perf_counter()
     per, trace = run_model_based_episodes(env, jax.random.PRNGKey(EVAL_SEED), cfg.episodes,
-                                          cfg.sigma)
+                                          cfg.sigma, weights=weights)
     summary = summarize(per, env.episode_length)
     # the UUB recovery test, the same displaced episodes and summary as every method's
     per_rec, _ = run_model_based_episodes(env, jax.random.PRNGKey(RECOVERY_SEED),
-                                          cfg.episodes, cfg.sigma, displaced=True)
+                                          cfg.episodes, cfg.sigma, weights=weights,
+                                          displaced=True)
     summary["recovery"] = recovery_summary(jax.tree.map(np.asarray, per_rec),
                                            env.episode_length)
     res["model_based"] = _from_summary([summary])
@@ -206,10 +213,8 @@ def run_cartpole(cfg: PaperConfig) -> dict:
 
 
 def run_ant(cfg: PaperConfig) -> dict:
+    # lazy: Brax's SAC (slow to import) stays off the cart-pole path
     from jaxcsdac.baselines.sac import SACConfig, evaluate_sac, sac_policy, train_sac
-    from jaxcsdac.envs import make_env
-    from jaxcsdac.evaluate import run_recovery
-    from jaxcsdac.train.run import resolve_config
 
     res = {}
     common = {"env": "ant", "total_env_steps": cfg.ant_steps}
@@ -217,8 +222,10 @@ def run_ant(cfg: PaperConfig) -> dict:
     _point_figures(csdac_dir)
     res["csdac_lambda0"], _ = _train_seeds(cfg, "ant-lambda0", {**common, "lyapunov": False},
                                            cfg.ant_seeds)
-    # SAC sees the env the CSDAC runs saw (``train.speed_limit=...`` included).
-    env = make_env("ant", **resolve_config({"env": "ant", **cfg.train}).env_kwargs)
+    # SAC sees the env the CSDAC runs saw (``train.speed_limit=...`` included), and
+    # their reward weights: the trainer's (mu1..mu3 have one owner)
+    tcfg = resolve_config({**common, **cfg.train})
+    env, weights = make_env("ant", **tcfg.env_kwargs), tcfg.weights
     summaries, walls = [], []
     for s in range(cfg.sac_seeds):
         run_dir = os.path.join(cfg.out, f"ant-sac-seed{s}")
@@ -228,11 +235,11 @@ def run_ant(cfg: PaperConfig) -> dict:
                 summaries.append(json.load(f))
             continue
         make_policy, params, metrics = train_sac(
-            env, SACConfig(num_timesteps=cfg.sac_steps, seed=s))
+            env, weights, SACConfig(num_timesteps=cfg.sac_steps, seed=s))
         walls.append(metrics["sac/wall_s"])
-        summary = evaluate_sac(env, make_policy, params, cfg.episodes)
+        summary = evaluate_sac(env, make_policy, params, weights, cfg.episodes)
         summary["recovery"], _ = run_recovery(env, sac_policy(env, make_policy, params),
-                                              cfg.episodes)
+                                              cfg.episodes, weights)
         os.makedirs(run_dir, exist_ok=True)
         with open(saved, "w") as f:
             json.dump(summary, f, indent=1)
@@ -344,7 +351,6 @@ def figures(results: dict, out: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from jaxcsdac import plots
 
     figs = os.path.join(out, "figures")
     os.makedirs(figs, exist_ok=True)
@@ -366,7 +372,6 @@ def figures(results: dict, out: str) -> None:
         fig.savefig(os.path.join(figs, f"{part}_methods.png"), dpi=110)
         plt.close(fig)
     if "ant" in results:
-        from jaxcsdac.train.grid import point_metrics
 
         curves = {}
         for label, name in (("CSDAC", "ant-csdac"), ("lambda = 0", "ant-lambda0")):
@@ -378,8 +383,6 @@ def figures(results: dict, out: str) -> None:
 
 
 def run_paper(cfg: PaperConfig) -> dict:
-    from jaxcsdac.train.run import resolve_config
-
     for part in cfg.parts:  # every train override checked before anything compiles
         resolve_config({"env": part, **cfg.train})
     os.makedirs(cfg.out, exist_ok=True)
@@ -406,9 +409,7 @@ def run_paper(cfg: PaperConfig) -> dict:
         f.write(md + "\n")
     figures(results, cfg.out)
     if cfg.readme:
-        import shutil
 
-        from jaxcsdac.report import replace_block
 
         with open(cfg.readme) as f:
             text = f.read()
@@ -425,8 +426,6 @@ def run_paper(cfg: PaperConfig) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    from jaxcsdac.cli import parse_overrides
-
     cfg = PaperConfig.from_flat(parse_overrides(argv))
     results = run_paper(cfg)
     print(markdown(results))
@@ -435,8 +434,6 @@ def main(argv: list[str]) -> int:
 
 
 def entry() -> None:
-    from jaxcsdac.cli import run_cli
-
     raise SystemExit(run_cli(main))
 
 

@@ -12,13 +12,29 @@ writes the table of config keys.
 
 from __future__ import annotations
 
+import csv
+import dataclasses
 import json
 import os
 import platform
+import shutil
 import statistics
 import sys
 
+import yaml
+
+from jaxcsdac.agents.csdac import AgentConfig
+from jaxcsdac.config import INT32_MAX, INT32_MIN, ConfigError, describe_field, field_specs
+from jaxcsdac.envs import env_configs, plant_config_class
+from jaxcsdac.envs.icps import ICPSConfig
+from jaxcsdac.envs.ofdma import NetworkConfig
 from jaxcsdac.evaluate import EVAL_METRICS, format_recovery, pool_recovery
+from jaxcsdac.plots import compare_curves
+from jaxcsdac.train.config import TrainConfig
+from jaxcsdac.train.grid import point_metrics
+from jaxcsdac.train.records import read_metrics
+from jaxcsdac.train.run import load_config, resolve_config
+from jaxcsdac.train.run_folder import RunFolder
 
 
 def results_markdown(run_dir: str) -> str:
@@ -52,15 +68,6 @@ def results_markdown(run_dir: str) -> str:
 def config_keys_markdown(env: str = "cartpole") -> str:
     """Every ``key=value`` key of the training CLI: where it lives, its type, the values it
     accepts (the same ``Spec`` that ``check_fields`` enforces) and its default."""
-    import dataclasses
-
-    from jaxcsdac.agents.csdac import AgentConfig
-    from jaxcsdac.config import INT32_MAX, INT32_MIN, describe_field, field_specs
-    from jaxcsdac.envs import plant_config_class
-    from jaxcsdac.envs.icps import ICPSConfig
-    from jaxcsdac.envs.ofdma import NetworkConfig
-    from jaxcsdac.train.config import TrainConfig
-
     groups = [("trainer", TrainConfig), ("agent", AgentConfig), ("env", ICPSConfig),
               ("downlink", NetworkConfig), ("cartpole", plant_config_class("cartpole")),
               ("ant", plant_config_class("ant"))]
@@ -87,11 +94,6 @@ def config_keys_markdown(env: str = "cartpole") -> str:
 def grid_markdown(run_dir: str, readme_dir: str) -> str:
     """A grid run's table (mean ± std over seeds per weight triple, Pareto-optimal rows in
     bold) and its front figure, copied to ``docs/`` beside the README."""
-    import csv
-    import shutil
-
-    import yaml
-
     with open(os.path.join(run_dir, "grid.csv")) as f:
         rows = list(csv.DictReader(f))
     with open(os.path.join(run_dir, "pareto.csv")) as f:
@@ -140,14 +142,10 @@ _NOT_OVERRIDES = {"run_dir", "resume", "progress", "eval_episodes", "total_env_s
 
 def run_overrides(run_dir: str) -> dict:
     """The config keys a run set away from its env's defaults (what makes it different)."""
-    from jaxcsdac.train.run import load_config
-
     return _overrides(load_config(run_dir))
 
 
 def _overrides(cfg) -> dict:
-    from jaxcsdac.train.run import resolve_config
-
     default = _resolved_flat(resolve_config({"env": cfg.env}))
     return {k: v for k, v in _resolved_flat(cfg).items()
             if k not in _NOT_OVERRIDES and default.get(k) != v}
@@ -156,10 +154,6 @@ def _overrides(cfg) -> dict:
 def _resolved_flat(cfg) -> dict:
     """A config's flat keys with every env key's value, not only those it set: an env key
     whose default moved since a run still shows as that run's override."""
-    import dataclasses
-
-    from jaxcsdac.envs import env_configs
-
     env = {}
     for part in env_configs(cfg.env, **cfg.env_kwargs):
         env.update(dataclasses.asdict(part))
@@ -169,14 +163,10 @@ def _resolved_flat(cfg) -> dict:
 def run_row(run_dir: str) -> dict:
     """One run's test metrics: a grid folder's mean ± std over its seeds (one weight triple),
     or a single run's mean ± std over its test episodes; with the final training lambda."""
-    from jaxcsdac.train.grid import read_point_rows
-    from jaxcsdac.train.records import read_metrics
-    from jaxcsdac.train.run import load_config
-
     tcfg = load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
     metrics = (*EVAL_METRICS, "final_lambda")
     if os.path.exists(os.path.join(run_dir, "grid_points.jsonl")):
-        rows = read_point_rows(run_dir)
+        rows = RunFolder(run_dir).read_point_rows()
         if len({(r["mu1"], r["mu2"], r["mu3"]) for r in rows}) != 1:
             raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
                              "use `report README.md NAME RUN_DIR` for its table")
@@ -226,8 +216,6 @@ def labelled_runs(args: list[str]) -> dict[str, str]:
 def _read_run(label: str, run_dir: str, read):
     """read(run_dir), with a folder that is no run's (load_config's ConfigError) reported
     as one line naming the argument, not as a traceback."""
-    from jaxcsdac.config import ConfigError
-
     try:
         return read(run_dir)
     except ConfigError as e:
@@ -237,14 +225,11 @@ def _read_run(label: str, run_dir: str, read):
 def run_curves(run_dir: str) -> dict[str, list[dict]]:
     """A run's metrics rows as {"": rows}; a grid folder's, one entry per point
     ({"seed S": rows}, with the weights in the name where they differ)."""
-    from jaxcsdac.train.grid import point_metrics, read_point_rows
-    from jaxcsdac.train.records import read_metrics
-    from jaxcsdac.train.run import load_config
 
     load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
     if not os.path.exists(os.path.join(run_dir, "grid.yaml")):
         return {"": read_metrics(run_dir)}
-    points = read_point_rows(run_dir)
+    points = RunFolder(run_dir).read_point_rows()
     if not points:  # an unfinished grid: its first point's log
         return {"": point_metrics(run_dir)}
     weights = {k for k in ("mu1", "mu2", "mu3") if len({p[k] for p in points}) > 1}
@@ -298,7 +283,6 @@ def replace_block(text: str, name: str, body: str) -> str:
 
 def main(argv: list[str]) -> int:
     if argv and argv[0] == "compare" and len(argv) >= 3:
-        from jaxcsdac.plots import compare_curves
 
         runs = labelled_runs(argv[2:])
         curves = {}

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcsdac.envs import make_env
+from jaxcsdac.envs import Weights, make_env
 from jaxcsdac.evaluate import (
     EVAL_METRICS,
     evaluate_run,
@@ -21,10 +21,12 @@ from jaxcsdac.evaluate import (
     summarize,
 )
 
+W = Weights.create(0.2, 100.0, 1.0)  # the reward weights of these tests
+
 
 def test_last_violation_step_matches_the_trace():
     env = make_env("cartpole", constraint_x=0.05)  # C > 0 within reach of a random policy
-    per, trace = run_episodes(env, lambda s, k: env.random_action(k), jax.random.PRNGKey(3), 6)
+    per, trace = run_episodes(env, lambda s, k: env.random_action(k), jax.random.PRNGKey(3), 6, W)
     c, alive = np.asarray(trace["constraint"]), np.asarray(trace["alive"])
     last = np.asarray(per["last_violation_step"])
     for e in range(6):
@@ -103,7 +105,7 @@ def test_lqr_recovers_and_holding_zero_fails():
 
     env = make_env("cartpole")
     # LQR (the model-based baseline) pulls the cart back toward x = 0
-    per, trace = run_model_based_episodes(env, jax.random.PRNGKey(1), 4, 0.2, displaced=True)
+    per, trace = run_model_based_episodes(env, jax.random.PRNGKey(1), 4, 0.2, W, displaced=True)
     x1 = np.abs(np.asarray(trace["plant_obs"])[:, 0, 0])  # x after the first step
     assert ((x1 > 1.25) & (x1 < 1.95)).all(), x1  # started at |x0| in [1.3, 1.9]
     rec = np.asarray(per["recovery_steps"])
@@ -113,13 +115,13 @@ def test_lqr_recovers_and_holding_zero_fails():
     assert block["recovered"] == 4 and block["failed"] == 0
     assert block["max_recovery_steps"] == rec.max()
 
-    block, trace = run_recovery(env, _hold_zero(env), 4)
+    block, trace = run_recovery(env, _hold_zero(env), 4, W)
     assert block["recovered"] == 0 and block["failed"] == 4
     assert all(r["recovery_steps"] == -1 for r in block["per_episode"])
 
     # alive to the end but still outside at step 19: not recovered, not failed
     short = make_env("cartpole", episode_length=20)
-    per, trace = run_model_based_episodes(short, jax.random.PRNGKey(1), 3, 0.2,
+    per, trace = run_model_based_episodes(short, jax.random.PRNGKey(1), 3, 0.2, W,
                                           displaced=True)
     np.testing.assert_array_equal(per["recovery_steps"], [-1, -1, -1])
     np.testing.assert_array_equal(per["episode_length"], [20, 20, 20])
@@ -131,15 +133,15 @@ def test_standard_episodes_ignore_a_training_displaced_fraction():
     trained_wide = make_env("cartpole", displaced_fraction=1.0)
     policy = _hold_zero(env)
     key = jax.random.PRNGKey(7)
-    ref, ref_trace = run_episodes(env, policy, key, 4)
-    same, trace = run_episodes(trained_wide, policy, key, 4, displaced=False)
+    ref, ref_trace = run_episodes(env, policy, key, 4, W)
+    same, trace = run_episodes(trained_wide, policy, key, 4, W, displaced=False)
     assert set(same) == set(ref) and "recovery_steps" not in same
     for k in ref:
         np.testing.assert_array_equal(same[k], ref[k], err_msg=k)
     alive = np.asarray(ref_trace["alive"]) > 0  # past the end, auto-resets differ
     np.testing.assert_array_equal(np.asarray(trace["plant_obs"])[alive],
                                   np.asarray(ref_trace["plant_obs"])[alive])
-    displaced, _ = run_episodes(env, policy, key, 4, displaced=True)
+    displaced, _ = run_episodes(env, policy, key, 4, W, displaced=True)
     assert not np.array_equal(displaced["violations"], ref["violations"])
 
 

@@ -6,13 +6,14 @@ import pytest
 
 from jaxcsdac.evaluate import EVAL_METRICS
 from jaxcsdac.report import main, run_overrides, run_row
-from jaxcsdac.train.run import resolve_config, save_config
+from jaxcsdac.train.run import resolve_config
+from jaxcsdac.train.run_folder import RunFolder
 
 
 def single_run(path, overrides, episode_lengths, final_lambda):
     path.mkdir()
-    save_config(resolve_config({"env": "cartpole", "run_dir": str(path), **overrides}),
-                str(path))
+    RunFolder(str(path)).save_config(
+        resolve_config({"env": "cartpole", "run_dir": str(path), **overrides}))
     n = len(episode_lengths)
     mean = {k: 1.0 for k in EVAL_METRICS}
     mean["episode_length"] = sum(episode_lengths) / n
@@ -28,8 +29,8 @@ def single_run(path, overrides, episode_lengths, final_lambda):
 
 def grid_folder(path, overrides, points):
     path.mkdir()
-    save_config(resolve_config({"env": "cartpole", "run_dir": str(path), **overrides}),
-                str(path))
+    RunFolder(str(path)).save_config(
+        resolve_config({"env": "cartpole", "run_dir": str(path), **overrides}))
     with open(path / "grid_points.jsonl", "w") as f:
         for i, p in enumerate(points):
             row = {"point": i, "mu1": 0.3, "mu2": 100.0, "mu3": 1.0, "seed": i, "episodes": 10,

@@ -98,13 +98,15 @@ def test_run_folder_holds_no_pickle_and_restores_without_it(tmp_path, monkeypatc
     from jaxcsdac.train.checkpoint import Checkpoints
     from jaxcsdac.train.loop import make_train
     from jaxcsdac.train.records import MetricsLog, read_metrics
-    from jaxcsdac.train.run import load_run, prepare_run_dir, resolve_config, save_config
+    from jaxcsdac.train.run import load_run, resolve_config
+    from jaxcsdac.train.run_folder import prepare_run_folder
 
     cfg = resolve_config({"env": "cartpole", "num_envs": 4, "unroll_length": 4,
                           "total_env_steps": 32, "num_minibatches": 1, "hidden": [8],
                           "run_dir": str(tmp_path / "run"), "progress": False})
-    run_dir = prepare_run_dir(cfg)
-    save_config(cfg, run_dir)
+    folder = prepare_run_folder(cfg)
+    folder.save_config(cfg)
+    run_dir = folder.path
     trainer = make_train(cfg)
     abstract = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)

@@ -22,7 +22,14 @@ from flax import struct
 
 from jaxcsdac.agents import lyapunov, ppo
 from jaxcsdac.agents.networks import CSDACNetworks, NetworkSizes
-from jaxcsdac.envs.icps import cascade_first_obs
+
+
+def cascade_first_obs(first_obs: jax.Array, beta: jax.Array) -> jax.Array:
+    """S^1[k] as the first module sees it (Section III-B): the env's part plus the base
+    module's beta[k], the decision of the same step that the env cannot know when it emits
+    the observation. first_obs: (..., F) -> (..., F + 1)."""
+    b = jnp.asarray(beta, first_obs.dtype)[..., None]
+    return jnp.concatenate([first_obs, b], axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)

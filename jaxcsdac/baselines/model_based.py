@@ -31,6 +31,7 @@ from jaxcsdac.config import ConfigError
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights
 from jaxcsdac.envs.icps import ICPSState
 from jaxcsdac.envs.ofdma import channel_gains
+from jaxcsdac.evaluate import run_episodes
 
 
 @struct.dataclass
@@ -75,7 +76,7 @@ class ETCEnv:
     def episode_length(self) -> int:
         return self.env.episode_length
 
-    def reset(self, key: jax.Array, weights: Weights | None = None,
+    def reset(self, key: jax.Array, weights: Weights,
               displaced: bool | jax.Array | None = None) -> ETCState:
         s = self.env.reset(key, weights, displaced=displaced)
         return ETCState(env=s, x_sent=jnp.zeros_like(s.plant_obs))
@@ -125,7 +126,7 @@ def model_based_policy(env: ICPSEnv, k: jax.Array, sigma: float,
 
 
 def run_model_based_episodes(env: ICPSEnv, key: jax.Array, episodes: int, sigma: float,
-                             k: jax.Array | None = None, weights: Weights | None = None,
+                             weights: Weights, k: jax.Array | None = None,
                              allocation: AllocationConfig | None = None,
                              displaced: bool = False):
     """``episodes`` test episodes of the baseline; outputs exactly ``evaluate.run_episodes``'
@@ -133,8 +134,6 @@ def run_model_based_episodes(env: ICPSEnv, key: jax.Array, episodes: int, sigma:
     the UUB recovery test's displaced starts, as ``run_episodes``'.
 
     k: (1, 4) LQR gain; None: ``model_based_gain(env)`` with the default ``LQRConfig``."""
-    # Imported here: evaluation sits above the baselines (SPEC §2), and may import them.
-    from jaxcsdac.evaluate import run_episodes
 
     k = model_based_gain(env) if k is None else k
     policy = model_based_policy(env, k, sigma, allocation)

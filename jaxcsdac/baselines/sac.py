@@ -19,8 +19,8 @@ the adapter's decode -> ``ICPSAction``) and ``summarize``s it into the eval.json
 the same metrics and test episodes as CSDAC's.
 
 CLI: ``python -m jaxcsdac.baselines.sac env=ant num_timesteps=200000 run_dir=runs/ant-sac``
-(``SACConfig`` keys plus ``env``, ``run_dir``, ``eval_episodes``, ``eval_seed`` and the env's
-config keys).
+(``SACConfig`` keys plus ``env``, ``run_dir``, ``eval_episodes``, ``eval_seed``, the env's
+config keys and the trainer's reward weights ``mu1``..``mu3``, with the trainer's defaults).
 """
 
 from __future__ import annotations
@@ -38,10 +38,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcsdac.config import ConfigError, check_fields, check_positive_int, param
+from jaxcsdac.cli import parse_overrides, run_cli
+from jaxcsdac.config import ConfigError, check_fields, check_positive_int, field_names, param
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights, make_env
-from jaxcsdac.envs.brax_adapter import BraxICPSEnv
+from jaxcsdac.envs.brax_adapter import BraxICPSEnv, decode_action
 from jaxcsdac.envs.icps import ICPSState
+from jaxcsdac.evaluate import format_table, run_episodes, summarize
+from jaxcsdac.train.run import resolve_config
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,16 +111,17 @@ def _icps_env(env: str | ICPSEnv | BraxICPSEnv) -> ICPSEnv:
                       f"{type(env).__name__}")
 
 
-def make_brax_env(env: str | ICPSEnv | BraxICPSEnv, cfg: SACConfig | None = None
-                  ) -> BraxICPSEnv:
-    """The adapter SAC trains on (auto-reset off, reward R^0 + w R^1)."""
+def make_brax_env(env: str | ICPSEnv | BraxICPSEnv, weights: Weights,
+                  cfg: SACConfig | None = None) -> BraxICPSEnv:
+    """The adapter SAC trains on (auto-reset off, reward R^0 + w R^1 under ``weights``)."""
     cfg = SACConfig() if cfg is None else cfg
-    return BraxICPSEnv(_icps_env(env), first_module_weight=cfg.first_module_weight)
+    return BraxICPSEnv(_icps_env(env), weights, first_module_weight=cfg.first_module_weight)
 
 
-def train_sac(env: str | ICPSEnv | BraxICPSEnv, cfg: SACConfig | None = None,
+def train_sac(env: str | ICPSEnv | BraxICPSEnv, weights: Weights, cfg: SACConfig | None = None,
               progress_fn: Callable[[int, dict], None] | None = None):
-    """Trains Brax's SAC on the ICPS env ``env`` (a name for ``make_env``, or an env).
+    """Trains Brax's SAC on the ICPS env ``env`` (a name for ``make_env``, or an env) under
+    the reward weights ``weights`` (the trainer's, ``TrainConfig.weights``).
 
     Returns Brax's (make_policy, params, metrics): ``make_policy(params, deterministic)``
     -> policy(obs (D_obs,), key) -> (action (D_act,), extras); params = (normalizer
@@ -129,7 +133,7 @@ def train_sac(env: str | ICPSEnv | BraxICPSEnv, cfg: SACConfig | None = None,
     from brax.training.agents.sac import train as sac_train
 
     cfg = SACConfig() if cfg is None else cfg
-    benv = make_brax_env(env, cfg)
+    benv = make_brax_env(env, weights, cfg)
     episode_length = cfg.episode_length or benv.icps.episode_length
     network_factory = functools.partial(sac_networks.make_sac_networks,
                                         hidden_layer_sizes=cfg.hidden_layer_sizes)
@@ -166,24 +170,23 @@ def train_sac(env: str | ICPSEnv | BraxICPSEnv, cfg: SACConfig | None = None,
 def sac_policy(env: ICPSEnv | BraxICPSEnv, make_policy: Callable, params: Any,
                deterministic: bool = True) -> Callable[[ICPSState, jax.Array], ICPSAction]:
     """A trained SAC policy as a ``jaxcsdac.evaluate.Policy`` over one ICPS state."""
-    benv = env if isinstance(env, BraxICPSEnv) else BraxICPSEnv(env)
+    icps = _icps_env(env)
     inference = make_policy(params, deterministic=deterministic)
 
     def policy(state: ICPSState, key: jax.Array) -> ICPSAction:
         obs = jnp.concatenate([state.obs.base, state.obs.first])
         action, _ = inference(obs, key)
-        return benv.decode(action)
+        return decode_action(icps, action)
 
     return policy
 
 
 def evaluate_sac(env: ICPSEnv | BraxICPSEnv, make_policy: Callable, params: Any,
-                 episodes: int = 50, seed: int = 12345, deterministic: bool = True,
-                 weights: Weights | None = None, run_dir: str | None = None) -> dict:
+                 weights: Weights, episodes: int = 50, seed: int = 12345,
+                 deterministic: bool = True, run_dir: str | None = None) -> dict:
     """The test protocol of CSDAC (``evaluate.run_episodes``, ``episodes`` episodes of the
     env's episode length) with the SAC policy; returns ``evaluate.summarize``'s eval.json
     structure (plus ``deterministic``), written to ``run_dir/eval.json`` when given."""
-    from jaxcsdac.evaluate import run_episodes, summarize
 
     check_positive_int("episodes", episodes)
     icps = _icps_env(env)
@@ -202,10 +205,6 @@ _CLI_KEYS = {"env", "run_dir", "eval_episodes", "eval_seed"}
 
 
 def main(argv: list[str]) -> int:
-    from jaxcsdac.cli import parse_overrides
-    from jaxcsdac.config import field_names
-    from jaxcsdac.evaluate import format_table
-
     args = parse_overrides(argv)
     name = str(args.pop("env", "cartpole"))
     run_dir = args.pop("run_dir", None)
@@ -213,6 +212,9 @@ def main(argv: list[str]) -> int:
     check_positive_int("eval_episodes", episodes)
     eval_seed = args.pop("eval_seed", 12345)
     check_positive_int("eval_seed", eval_seed, minimum=0)
+    # mu1..mu3 are the trainer's keys, with its per-env defaults: SAC optimizes CSDAC's rewards
+    weights = resolve_config({"env": name, **{k: args.pop(k) for k in ("mu1", "mu2", "mu3")
+                                              if k in args}}).weights
     sac_keys = field_names(SACConfig)
     cfg = SACConfig(**{k: v for k, v in args.items() if k in sac_keys})
     env = make_env(name, **{k: v for k, v in args.items() if k not in sac_keys})
@@ -223,8 +225,8 @@ def main(argv: list[str]) -> int:
         print(f"step {step}: eval return {float(ret):.1f}, training sps {float(sps):.0f}",
               flush=True)
 
-    make_policy, params, metrics = train_sac(env, cfg, progress)
-    summary = evaluate_sac(env, make_policy, params, episodes, seed=eval_seed,
+    make_policy, params, metrics = train_sac(env, weights, cfg, progress)
+    summary = evaluate_sac(env, make_policy, params, weights, episodes, seed=eval_seed,
                            run_dir=run_dir)
     if run_dir is not None:
         with open(os.path.join(run_dir, "train_metrics.json"), "w") as f:
@@ -241,8 +243,6 @@ def main(argv: list[str]) -> int:
 
 
 def entry() -> None:
-    from jaxcsdac.cli import run_cli
-
     raise SystemExit(run_cli(main))
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from jaxcsdac.config import ConfigError, split_overrides
+from jaxcsdac.envs.cartpole import CartPole, CartPoleConfig
 from jaxcsdac.envs.icps import (
     ICPSAction,
     ICPSConfig,
@@ -17,7 +18,6 @@ from jaxcsdac.envs.icps import (
     ICPSState,
     StepInfo,
     Weights,
-    cascade_first_obs,
 )
 from jaxcsdac.envs.ofdma import NetworkConfig, fbl_rate, shannon_rate
 
@@ -26,10 +26,10 @@ ENV_NAMES = ("cartpole", "ant")
 
 def plant_config_class(name: str) -> type:
     if name == "cartpole":
-        from jaxcsdac.envs.cartpole import CartPoleConfig
-
         return CartPoleConfig
     if name == "ant":
+        # lazy, here and in make_env: MuJoCo and MJX (slow to import) stay off the
+        # cart-pole path
         from jaxcsdac.envs.ant import AntConfig
 
         return AntConfig
@@ -53,8 +53,6 @@ def make_env(name: str, **config: Any) -> ICPSEnv:
     """Builds the ICPS env ``name`` with flat config overrides; validates before tracing."""
     icps_cfg, net_cfg, plant_cfg = env_configs(name, **config)
     if name == "cartpole":
-        from jaxcsdac.envs.cartpole import CartPole
-
         plant = CartPole(cfg=plant_cfg)
     else:
         from jaxcsdac.envs.ant import make_ant
@@ -65,6 +63,6 @@ def make_env(name: str, **config: Any) -> ICPSEnv:
 
 __all__ = [
     "ENV_NAMES", "ICPSAction", "env_configs", "ICPSConfig", "ICPSEnv", "ICPSObs", "ICPSState",
-    "NetworkConfig", "StepInfo", "Weights", "cascade_first_obs", "fbl_rate", "make_env",
+    "NetworkConfig", "StepInfo", "Weights", "fbl_rate", "make_env",
     "plant_config_class", "shannon_rate",
 ]

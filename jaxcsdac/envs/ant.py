@@ -34,10 +34,13 @@ import mujoco
 import numpy as np
 from etils import epath
 from flax import struct
-from mujoco import mjx
 
 from jaxcsdac.config import ConfigError, check_fields, param
+from jaxcsdac.envs.mjx_import import quiet_mjx_import
 from jaxcsdac.envs.plant import PlantStep
+
+with quiet_mjx_import():
+    from mujoco import mjx
 
 _SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
 PHYSICS = ("mjx", "native")

@@ -6,7 +6,9 @@ Brax's learners emit one flat action in [-1, 1]^D, decoded here into the cascade
   a[1 : 1+m]                    -> u
   a[1+m : 1+m+J(N+1)] (J, N+1)  -> A = argmax per sub-carrier (N: unassigned)
   a[-J:]                        -> P on the env's log power scale ((a + 1) / 2 in [0, 1])
-The reward is R^0 + first_module_weight * R^1; the observation is the base observation
+The reward is R^0 + first_module_weight * R^1 under the reward weights the adapter is
+built with (the trainer's mu1..mu3, so that a Brax learner and CSDAC optimize the same
+rewards); the observation is the base observation
 followed by the first module's. The inner env does not auto-reset: Brax's training
 wrappers (``EpisodeWrapper``, ``AutoResetWrapper``) do that. ``done`` is the plant's
 termination only: truncation belongs to Brax's ``EpisodeWrapper``, which marks a step
@@ -21,17 +23,39 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
 
-from jaxcsdac.envs.icps import ICPSAction, ICPSEnv
+from jaxcsdac.envs.icps import ICPSAction, ICPSEnv, Weights
+from jaxcsdac.envs.mjx_import import quiet_mjx_import
 from jaxcsdac.envs.ofdma import power_from_unit
+
+with quiet_mjx_import():  # brax imports mujoco.mjx
+    from brax.envs.base import Env, State
+
+
+def flat_action_size(icps: ICPSEnv) -> int:
+    j, n, m = icps.num_subcarriers, icps.num_users, icps.control_size
+    return 1 + m + j * (n + 1) + j
+
+
+def decode_action(icps: ICPSEnv, action: jax.Array) -> ICPSAction:
+    """(flat_action_size,) in [-1, 1] -> the cascade's action (the module docstring's map)."""
+    j, n, m = icps.num_subcarriers, icps.num_users, icps.control_size
+    logits = action[1 + m: 1 + m + j * (n + 1)].reshape(j, n + 1)
+    level = (jnp.clip(action[-j:], -1.0, 1.0) + 1.0) / 2.0
+    return ICPSAction(
+        beta=(action[0] > 0).astype(jnp.int32),
+        u=jnp.clip(action[1: 1 + m], -1.0, 1.0),
+        assign=jnp.argmax(logits, -1).astype(jnp.int32),
+        power=power_from_unit(level, icps.params),
+    )
 
 
 class BraxICPSEnv(Env):
-    def __init__(self, env: ICPSEnv, first_module_weight: float = 1.0):
+    def __init__(self, env: ICPSEnv, weights: Weights, first_module_weight: float = 1.0):
         if env.cfg.auto_reset:
             env = dataclasses.replace(env, cfg=dataclasses.replace(env.cfg, auto_reset=False))
         self.icps = env
+        self.weights = weights
         self.first_module_weight = float(first_module_weight)
 
     @property
@@ -40,24 +64,14 @@ class BraxICPSEnv(Env):
 
     @property
     def action_size(self) -> int:
-        j, n, m = self.icps.num_subcarriers, self.icps.num_users, self.icps.control_size
-        return 1 + m + j * (n + 1) + j
+        return flat_action_size(self.icps)
 
     @property
     def backend(self) -> str:
         return "mjx" if self.icps.name == "ant" else "jax"
 
     def decode(self, action: jax.Array) -> ICPSAction:
-        """(action_size,) in [-1, 1] -> the cascade's action."""
-        j, n, m = self.icps.num_subcarriers, self.icps.num_users, self.icps.control_size
-        logits = action[1 + m: 1 + m + j * (n + 1)].reshape(j, n + 1)
-        level = (jnp.clip(action[-j:], -1.0, 1.0) + 1.0) / 2.0
-        return ICPSAction(
-            beta=(action[0] > 0).astype(jnp.int32),
-            u=jnp.clip(action[1: 1 + m], -1.0, 1.0),
-            assign=jnp.argmax(logits, -1).astype(jnp.int32),
-            power=power_from_unit(level, self.icps.params),
-        )
+        return decode_action(self.icps, action)
 
     def _obs(self, s) -> jax.Array:
         return jnp.concatenate([s.obs.base, s.obs.first])
@@ -69,7 +83,7 @@ class BraxICPSEnv(Env):
                 "reward_first": s.reward_first}
 
     def reset(self, rng: jax.Array) -> State:
-        s = self.icps.reset(rng)
+        s = self.icps.reset(rng, self.weights)
         zero = jnp.float32(0.0)
         return State(pipeline_state=s, obs=self._obs(s), reward=zero, done=zero,
                      metrics=self._metrics(s), info={})

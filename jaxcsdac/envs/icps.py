@@ -58,8 +58,9 @@ class ICPSAction:
 class ICPSObs:
     """base: s^0 = (plant obs, beta[k-1], u_applied[k-1]), (base_size,).
     first: s^1 without beta[k] = (s^N[k-1], onehot A[k-1], channel features), (first_size,).
-    The first module appends beta[k] itself (``cascade_first_obs``): it is the base module's
-    decision of the same step, which the env cannot know when it emits the observation."""
+    The first module appends beta[k] itself (``agents.csdac.cascade_first_obs``): it is the
+    base module's decision of the same step, which the env cannot know when it emits the
+    observation."""
 
     base: jax.Array
     first: jax.Array
@@ -121,16 +122,9 @@ class ICPSConfig:
     # the share of episodes (training resets included) that start displaced outside the
     # bound (the plant's displaced reset; LAC trains from wide initial states)
     displaced_fraction: float = param(0.0, ge=0.0, le=1.0)
-    mu1: float = param(0.2, ge=0.0)
-    mu2: float = param(100.0, ge=0.0)
-    mu3: float = param(1.0, ge=0.0)
 
     def __post_init__(self):
         check_fields(self)  # the types and the ranges declared above
-
-    @property
-    def weights(self) -> Weights:
-        return Weights.create(self.mu1, self.mu2, self.mu3)
 
 
 def _reset_where_done(env, done, k_reset, weights, key, nxt):
@@ -162,12 +156,6 @@ def _auto_reset(env, done, k_reset, weights, key, nxt):
         return out, jax.tree.map(lambda _: True, out)
 
     return f(done, k_reset, weights, key, nxt)
-
-
-def cascade_first_obs(first_obs: jax.Array, beta: jax.Array) -> jax.Array:
-    """S^1[k] as the first module sees it: the env's part plus the base module's beta[k]."""
-    b = jnp.asarray(beta, first_obs.dtype)[..., None]
-    return jnp.concatenate([first_obs, b], axis=-1)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -236,11 +224,11 @@ class ICPSEnv:
         return ICPSObs(base=base.astype(jnp.float32), first=first.astype(jnp.float32))
 
     # --- reset / step ---
-    def reset(self, key: jax.Array, weights: Weights | None = None,
+    def reset(self, key: jax.Array, weights: Weights,
               displaced: bool | jax.Array | None = None) -> ICPSState:
-        """A fresh episode. ``displaced``: start outside the bound (True), inside (False),
-        or None: displaced with probability ``displaced_fraction``."""
-        weights = self.cfg.weights if weights is None else weights
+        """A fresh episode under the reward weights ``weights`` (the trainer owns them; the
+        env keeps none). ``displaced``: start outside the bound (True), inside (False), or
+        None: displaced with probability ``displaced_fraction``."""
         key, k_plant, k_chan = jax.random.split(key, 3)
         if displaced is None:
             frac = self.cfg.displaced_fraction

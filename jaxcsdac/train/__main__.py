@@ -1,7 +1,8 @@
-"""``python -m jaxcsdac.train env=cartpole [key=value ...]``: train CSDAC into a run folder.
+"""``python -m jaxcsdac.train env=cartpole [key=value ...]``: train CSDAC into a run folder,
+then test it (``jaxcsdac.evaluate``).
 
 Any ``grid.*`` key (``grid.mu1=logspace(0.01,100,25) grid.seeds=5 ...``) trains the grid of
-reward weights x seeds instead, as one vmapped program (``jaxcsdac.train.grid``).
+reward weights x seeds instead, as one vmapped program (``jaxcsdac.sweep``).
 """
 
 from __future__ import annotations
@@ -10,46 +11,45 @@ import dataclasses
 import sys
 
 from jaxcsdac.cli import parse_overrides, run_cli
+from jaxcsdac.evaluate import evaluate_run, format_table
+from jaxcsdac.sweep import format_grid_table, grid_run
+from jaxcsdac.train.grid import (
+    GridConfig,
+    default_host_devices,
+    grid_mesh,
+    grid_points,
+    request_host_devices,
+    split_grid_overrides,
+)
+from jaxcsdac.train.records import read_metrics
+from jaxcsdac.train.run import resolve_config, train_run
+from jaxcsdac.train.run_folder import prepare_run_folder
 
 
 def main(argv: list[str]) -> int:
-    from jaxcsdac.train.grid import split_grid_overrides
-
     overrides, grid = split_grid_overrides(parse_overrides(argv))
     if grid is not None:
         return grid_main(overrides, grid)
-    from jaxcsdac.evaluate import format_table
-    from jaxcsdac.train.run import prepare_run_dir, resolve_config, train_run
-
     cfg = resolve_config(overrides)
     # writable, resumable: checked before anything is printed; the folder named once
-    cfg = dataclasses.replace(cfg, run_dir=prepare_run_dir(cfg))
+    cfg = dataclasses.replace(cfg, run_dir=prepare_run_folder(cfg).path)
     print(f"training {cfg.env}: {cfg.num_iterations} iterations x {cfg.num_envs} envs x "
           f"{cfg.unroll_length} steps", file=sys.stderr)
     out = train_run(cfg)
-    print(format_table(out["eval"], f"{cfg.env}: {out['eval']['episodes']} test episodes "
-                                    f"({out['run_dir']})"))
+    summary = evaluate_run(out["trainer"], out["state"], out["run_dir"], cfg.eval_episodes,
+                           metrics_rows=read_metrics(out["run_dir"]))
+    print(format_table(summary, f"{cfg.env}: {summary['episodes']} test episodes "
+                                f"({out['run_dir']})"))
     return 0
 
 
 def grid_main(overrides: dict, grid_flat: dict) -> int:
-    from jaxcsdac.train.grid import (
-        GridConfig,
-        default_host_devices,
-        format_grid_table,
-        grid_mesh,
-        grid_points,
-        grid_run,
-        request_host_devices,
-    )
-    from jaxcsdac.train.run import prepare_run_dir, resolve_config
-
     grid = GridConfig.from_flat(grid_flat)
     # before JAX starts its CPU backend; 0: one host device per core (GPUs: all visible)
     request_host_devices(grid.devices or default_host_devices(grid))
     cfg = resolve_config(overrides)
     grid_mesh(grid.devices)  # enough devices? (checked before the run folder is touched)
-    cfg = dataclasses.replace(cfg, run_dir=prepare_run_dir(cfg))
+    cfg = dataclasses.replace(cfg, run_dir=prepare_run_folder(cfg).path)
     n = len(grid_points(cfg, grid))
     print(f"training a {cfg.env} grid of {n} points: {cfg.num_iterations} iterations x "
           f"{cfg.num_envs} envs x {cfg.unroll_length} steps each", file=sys.stderr)

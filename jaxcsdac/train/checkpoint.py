@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
-from jaxcsdac.config import ConfigError
+from jaxcsdac.config import RunError
 
 
-class CheckpointError(ConfigError):
+class CheckpointError(RunError):
     """No checkpoint in a run folder could be restored."""
 
 

@@ -21,7 +21,7 @@ from jaxcsdac.config import (
     split_overrides,
 )
 from jaxcsdac.envs import ENV_NAMES, env_configs, plant_config_class
-from jaxcsdac.envs.icps import ICPSConfig
+from jaxcsdac.envs.icps import ICPSConfig, Weights
 from jaxcsdac.envs.ofdma import NetworkConfig
 
 _BATCH = "num_envs * unroll_length"
@@ -63,8 +63,6 @@ class TrainConfig:
     keep_checkpoints: int = param(3, ge=1)
     eval_episodes: int = param(50, ge=1)
     progress: bool = True
-    # testing: a NaN enters the base reward at this iteration (-1: off)
-    inject_nan_at: int = param(-1, ge=-1)
     agent: AgentConfig = AgentConfig()
     env_config: tuple[tuple[str, Any], ...] = ()  # flat make_env overrides
 
@@ -72,6 +70,11 @@ class TrainConfig:
         check_fields(self)  # types, the ranges above, then the relations between fields
         validate_agent(self.agent)
         env_configs(self.env, **self.env_kwargs)
+
+    @property
+    def weights(self) -> Weights:
+        """mu1..mu3 as the env's traced ``Weights`` (the trainer owns them; the env has none)."""
+        return Weights.create(self.mu1, self.mu2, self.mu3)
 
     @property
     def steps_per_iteration(self) -> int:

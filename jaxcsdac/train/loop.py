@@ -11,8 +11,6 @@ This is the one place where an env meets the agent.
 from __future__ import annotations
 
 import dataclasses
-import time
-from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -27,12 +25,8 @@ from jaxcsdac.agents.normalization import RunningStats
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights, make_env
 from jaxcsdac.envs.icps import ICPSState
 from jaxcsdac.envs.ofdma import power_from_unit
+from jaxcsdac.metrics import EPISODE_FIELDS, episode_increments, episode_summary
 from jaxcsdac.train.config import TrainConfig
-
-# Per-episode sums kept for every env; the evaluation reports the same quantities.
-EPISODE_FIELDS = ("control_return", "base_return", "network_return", "episode_length",
-                  "updates", "delivered_updates", "violations", "tx_energy", "bs_energy",
-                  "qos")
 
 
 @struct.dataclass
@@ -57,35 +51,6 @@ class TrainState:
     iteration: jax.Array
 
 
-def episode_increments(state: ICPSState) -> dict:
-    """What one step adds to each per-episode sum (works batched)."""
-    info = state.info
-    return {
-        "control_return": info.control_reward,
-        "base_return": state.reward_base,
-        "network_return": state.reward_first,
-        "episode_length": jnp.ones_like(info.beta),
-        "updates": info.beta,
-        "delivered_updates": info.delivered,
-        "violations": (info.constraint > 0).astype(jnp.float32),
-        "tx_energy": info.tx_power,
-        "bs_energy": info.total_power,
-        "qos": info.qos.mean(-1),
-    }
-
-
-def episode_summary(sums: dict) -> dict:
-    """Per-episode metrics from sums: totals, and per-step means for power and QoS."""
-    n = jnp.maximum(sums["episode_length"], 1.0)
-    out = {k: sums[k] for k in ("control_return", "base_return", "network_return",
-                                 "episode_length", "updates", "delivered_updates",
-                                 "violations")}
-    out["mean_power_w"] = sums["tx_energy"] / n
-    out["mean_bs_power_w"] = sums["bs_energy"] / n
-    out["qos_ratio"] = sums["qos"] / n
-    return out
-
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class Trainer:
     cfg: TrainConfig
@@ -97,7 +62,7 @@ class Trainer:
         return self.cfg.num_iterations
 
     def default_hparams(self) -> Weights:
-        return Weights.create(self.cfg.mu1, self.cfg.mu2, self.cfg.mu3)
+        return self.cfg.weights
 
     # --- helpers ---
     def _optimizer(self) -> optax.GradientTransformation:
@@ -262,9 +227,6 @@ class Trainer:
     def iteration(self, ts: TrainState) -> tuple[TrainState, dict]:
         key, k_roll, k_boot, k_upd = jax.random.split(ts.key, 4)
         (env_state, running, done_sums, done_count), traj = self._rollout(ts, k_roll)
-        if self.cfg.inject_nan_at >= 0:  # fault injection, to test the divergence guard
-            bad = ts.iteration == self.cfg.inject_nan_at
-            traj["r0"] = jnp.where(bad, jnp.nan, traj["r0"])
         multiplier, e, e_count = self._multiplier_step(ts, traj)
         batch = self._make_batch(ts, env_state, traj, k_boot, multiplier.value)
         (params, opt_state, lam), diag = self._update(ts, batch, k_upd, multiplier.value)
@@ -333,17 +295,3 @@ def make_train(config: TrainConfig | dict) -> Trainer:
 
 
 __all__ = ["Trainer", "TrainState", "make_train"]
-
-
-def run_chunks(run: Callable[[int], Callable], ts: Any, done: int, total: int, chunk: int):
-    """Advances ``ts`` from iteration ``done`` to ``total`` in chunks of at most ``chunk``
-    iterations; ``run(n)`` is the compiled chunk of n iterations (state -> (state, metrics)).
-    Yields (state, metrics, n, seconds) after each chunk, its metrics ready. Chunking never
-    changes the numbers (tests/train/test_loop.py); the caller logs and checkpoints."""
-    while done < total:
-        n = min(chunk, total - done)
-        t0 = time.perf_counter()
-        ts, metrics = run(n)(ts)
-        jax.block_until_ready(metrics)
-        done += n
-        yield ts, metrics, n, time.perf_counter() - t0

@@ -9,6 +9,9 @@ import math
 import os
 
 import numpy as np
+from tensorboardX import SummaryWriter
+
+from jaxcsdac.train.run_folder import RunFolder
 
 
 def to_python(value):
@@ -28,12 +31,9 @@ def metrics_rows(stacked: dict) -> list[dict]:
 
 class MetricsLog:
     def __init__(self, run_dir: str, tensorboard: bool = True):
-        self.path = os.path.join(run_dir, "metrics.jsonl")
-        self.writer = None
-        if tensorboard:
-            from tensorboardX import SummaryWriter
-
-            self.writer = SummaryWriter(os.path.join(run_dir, "tensorboard"))
+        folder = RunFolder(run_dir)
+        self.path = folder.metrics
+        self.writer = SummaryWriter(folder.tensorboard) if tensorboard else None
 
     def truncate(self, last_iteration: int) -> None:
         """Keeps the rows with iteration <= last_iteration (after a restore)."""
@@ -73,5 +73,5 @@ class MetricsLog:
 
 
 def read_metrics(run_dir: str) -> list[dict]:
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+    with open(RunFolder(run_dir).metrics) as f:
         return [json.loads(line) for line in f if line.strip()]

@@ -25,9 +25,11 @@ from jaxcsdac.baselines import (
 from jaxcsdac.baselines import allocation as al
 from jaxcsdac.baselines.lqr import solve_dare, spectral_radius
 from jaxcsdac.config import ConfigError
-from jaxcsdac.envs import ICPSAction, make_env, ofdma
+from jaxcsdac.envs import ICPSAction, Weights, make_env, ofdma
 from jaxcsdac.envs.cartpole import CartPoleConfig, cartpole_dynamics
 from jaxcsdac.evaluate import run_episodes
+
+W = Weights.create(0.2, 100.0, 1.0)  # the reward weights of these tests
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -130,7 +132,7 @@ def test_last_sent_state_is_the_last_delivered_one(env):
         return ICPSAction(beta=jnp.int32(1), u=jnp.zeros((1,)), assign=assign,
                           power=jnp.zeros((j,)).at[0].set(power))
 
-    s0 = wrapped.reset(jax.random.PRNGKey(0))
+    s0 = wrapped.reset(jax.random.PRNGKey(0), W)
     np.testing.assert_array_equal(s0.x_sent, np.zeros(4))
     s1 = step(s0, act(1.0))  # delivered
     assert float(s1.info.delivered) == 1.0
@@ -143,7 +145,7 @@ def test_last_sent_state_is_the_last_delivered_one(env):
 def test_fewer_updates_as_sigma_grows(env):
     updates = {}
     for sigma in (0.05, 0.2, 0.5):
-        per, _ = run_model_based_episodes(env, jax.random.PRNGKey(0), 8, sigma)
+        per, _ = run_model_based_episodes(env, jax.random.PRNGKey(0), 8, sigma, W)
         assert np.all(np.asarray(per["episode_length"]) == env.episode_length)
         updates[sigma] = float(np.mean(per["updates"]))
     print("updates per episode by sigma:", updates)
@@ -278,7 +280,7 @@ def test_allocator_against_the_optimal_assignment(fading):
 
 def test_full_baseline_keeps_the_pole_up_and_delivers(env):
     k = model_based_gain(env)
-    per, trace = run_model_based_episodes(env, jax.random.PRNGKey(42), 6, 0.2, k)
+    per, trace = run_model_based_episodes(env, jax.random.PRNGKey(42), 6, 0.2, W, k)
     per = jax.tree.map(np.asarray, per)
     assert np.all(per["episode_length"] == env.episode_length)  # never terminated
     assert np.all(per["violations"] == 0)
@@ -301,6 +303,6 @@ def test_full_baseline_keeps_the_pole_up_and_delivers(env):
         return ICPSAction(beta=jnp.int32(0), u=jnp.zeros((1,)),
                           assign=jnp.full((j,), env.num_users, jnp.int32), power=jnp.zeros((j,)))
 
-    ref_per, ref_trace = run_episodes(env, hold, jax.random.PRNGKey(0), 6)
+    ref_per, ref_trace = run_episodes(env, hold, jax.random.PRNGKey(0), 6, W)
     assert set(per) == set(ref_per)
     assert {k: v.shape for k, v in trace.items()} == {k: v.shape for k, v in ref_trace.items()}

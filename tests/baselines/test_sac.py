@@ -10,8 +10,10 @@ from brax.envs.wrappers import training
 from jaxcsdac.baselines import SACConfig, evaluate_sac, sac_policy, train_sac
 from jaxcsdac.baselines.sac import make_brax_env
 from jaxcsdac.config import ConfigError
-from jaxcsdac.envs import make_env
+from jaxcsdac.envs import Weights, make_env
 from jaxcsdac.evaluate import EVAL_METRICS
+
+W = Weights.create(0.2, 100.0, 1.0)  # the reward weights of these tests
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -27,7 +29,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def trained(env):
-    return train_sac(env, SACConfig(**TINY))
+    return train_sac(env, W, SACConfig(**TINY))
 
 
 @pytest.mark.parametrize("key,value", [
@@ -52,7 +54,7 @@ def test_adapter_leaves_truncation_to_brax(env):
     """At the time limit Brax's EpisodeWrapper must see done = 0 from the adapter, so that
     it marks the step a truncation (bootstrapped), not a termination."""
     short = make_env("cartpole", episode_length=5)
-    benv = training.wrap(make_brax_env(short), episode_length=5)
+    benv = training.wrap(make_brax_env(short, W), episode_length=5)
     state = jax.jit(benv.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
     step = jax.jit(benv.step)
     hold = jnp.zeros((2, benv.action_size)).at[:, 0].set(-1.0)  # beta = 0, u held at 0
@@ -95,7 +97,7 @@ def test_policy_gives_valid_icps_actions(env, trained):
 
 def test_evaluate_sac_gives_the_eval_json_structure(env, trained, tmp_path):
     make_policy, params, _ = trained
-    summary = evaluate_sac(env, make_policy, params, episodes=3, run_dir=str(tmp_path))
+    summary = evaluate_sac(env, make_policy, params, W, episodes=3, run_dir=str(tmp_path))
     assert summary["episodes"] == 3 and summary["deterministic"] is True
     assert set(summary["mean"]) == set(EVAL_METRICS) == set(summary["std"])
     assert len(summary["per_episode"]) == 3
@@ -106,4 +108,4 @@ def test_evaluate_sac_gives_the_eval_json_structure(env, trained, tmp_path):
     assert all(1 <= x <= env.episode_length for x in lengths)
     assert (tmp_path / "eval.json").exists()
     with pytest.raises(ConfigError, match="^episodes:"):
-        evaluate_sac(env, make_policy, params, episodes=0)
+        evaluate_sac(env, make_policy, params, W, episodes=0)

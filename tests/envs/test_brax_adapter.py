@@ -5,12 +5,14 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.wrappers import training
 
-from jaxcsdac.envs import make_env
+from jaxcsdac.envs import Weights, make_env
 from jaxcsdac.envs.brax_adapter import BraxICPSEnv
+
+W = Weights.create(0.2, 100.0, 1.0)  # the reward weights of these tests
 
 
 def test_decode_round_trip():
-    env = BraxICPSEnv(make_env("cartpole"))
+    env = BraxICPSEnv(make_env("cartpole"), W)
     j, n = env.icps.num_subcarriers, env.icps.num_users
     logits = (-jnp.ones((j, n + 1))).at[jnp.arange(j), jnp.arange(j) % (n + 1)].set(1.0)
     a = jnp.concatenate([jnp.array([0.5, -0.3]), logits.reshape(-1), jnp.ones(j)])
@@ -22,7 +24,7 @@ def test_decode_round_trip():
 
 
 def test_brax_training_wrappers_run_and_reset():
-    env = training.wrap(BraxICPSEnv(make_env("cartpole")), episode_length=300)
+    env = training.wrap(BraxICPSEnv(make_env("cartpole"), W), episode_length=300)
     state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), 8))
     assert state.obs.shape == (8, env.observation_size)
     step = jax.jit(env.step)

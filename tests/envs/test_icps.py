@@ -5,8 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxcsdac.agents.csdac import cascade_first_obs
 from jaxcsdac.config import ConfigError
-from jaxcsdac.envs import ICPSAction, Weights, cascade_first_obs, make_env
+from jaxcsdac.envs import ICPSAction, Weights, make_env
+
+W = Weights.create(0.2, 100.0, 1.0)  # the reward weights of these tests
 
 
 def action(env, beta, u, urllc_power=1.0):
@@ -29,7 +32,7 @@ def step(env):
 
 
 def test_zero_order_hold(env, step):
-    s = env.reset(jax.random.PRNGKey(0))
+    s = env.reset(jax.random.PRNGKey(0), W)
     s = step(s, action(env, 1, 0.7))
     assert float(s.info.delivered) == 1.0
     np.testing.assert_allclose(s.info.u_applied, [0.7])
@@ -41,18 +44,18 @@ def test_zero_order_hold(env, step):
 
 
 def test_packet_drop_on_outage(env, step):
-    s = env.reset(jax.random.PRNGKey(0))
+    s = env.reset(jax.random.PRNGKey(0), W)
     s = step(s, action(env, 1, 0.5))
     s = step(s, action(env, 1, -0.5, urllc_power=1e-9))  # far too little power
     assert float(s.info.beta) == 1.0 and float(s.info.delivered) == 0.0
     assert float(s.info.qos[0]) == 0.0
     np.testing.assert_allclose(s.info.u_applied, [0.5])  # lost update: old input held
-    assert float(s.reward_base) == pytest.approx(1.0 - env.cfg.mu1)  # the update still costs
+    assert float(s.reward_base) == pytest.approx(1.0 - float(W.mu1))  # the update still costs
 
 
 def test_no_drop_when_disabled():
     env = make_env("cartpole", drop_on_outage=False)
-    s = env.reset(jax.random.PRNGKey(0))
+    s = env.reset(jax.random.PRNGKey(0), W)
     s = env.step(s, action(env, 1, -0.5, urllc_power=1e-9))
     assert float(s.info.delivered) == 1.0
     np.testing.assert_allclose(s.info.u_applied, [-0.5])
@@ -61,7 +64,7 @@ def test_no_drop_when_disabled():
 def test_plant_matches_applied_input(env, step):
     from jaxcsdac.envs.cartpole import cartpole_dynamics
 
-    s0 = env.reset(jax.random.PRNGKey(4))
+    s0 = env.reset(jax.random.PRNGKey(4), W)
     s1 = step(s0, action(env, 1, 0.3))
     np.testing.assert_allclose(s1.plant, cartpole_dynamics(s0.plant, jnp.float32(3.0)),
                                rtol=1e-6)
@@ -74,7 +77,7 @@ def test_episodes_truncate_at_300_and_auto_reset():
         s = env.step(s, env.random_action(k))
         return s, (s.done, s.info.truncated, s.info.terminated, s.info.episode_step, s.t)
 
-    s = env.reset(jax.random.PRNGKey(0))
+    s = env.reset(jax.random.PRNGKey(0), W)
     _, (done, trunc, term, ep_step, t) = jax.lax.scan(
         jax.jit(body), s, jax.random.split(jax.random.PRNGKey(1), 650)
     )
@@ -85,7 +88,7 @@ def test_episodes_truncate_at_300_and_auto_reset():
 
 
 def test_termination_resets_the_plant(env, step):
-    s = env.reset(jax.random.PRNGKey(0))
+    s = env.reset(jax.random.PRNGKey(0), W)
     s = s.replace(plant=jnp.array([0.0, 0.0, 0.26, 5.0]))
     s = step(s, action(env, 1, 0.0))
     assert float(s.info.terminated) == 1.0 and float(s.done) == 1.0
@@ -95,16 +98,16 @@ def test_termination_resets_the_plant(env, step):
 
 
 def test_reward_first_and_info(env, step):
-    s = env.reset(jax.random.PRNGKey(0))
+    s = env.reset(jax.random.PRNGKey(0), W)
     s = step(s, action(env, 1, 0.0, urllc_power=0.5))
     q = s.info.qos
-    expected = -(0.1 + 0.5 / 0.38) + env.cfg.mu3 * float(10.0 * q[0] + q[1:].sum())
+    expected = -(0.1 + 0.5 / 0.38) + float(W.mu3) * float(10.0 * q[0] + q[1:].sum())
     assert float(s.reward_first) == pytest.approx(expected, rel=1e-5)
     assert float(s.info.tx_power) == pytest.approx(0.5)
 
 
 def test_observation_sizes(env):
-    s = env.reset(jax.random.PRNGKey(0))
+    s = env.reset(jax.random.PRNGKey(0), W)
     assert s.obs.base.shape == (env.base_obs_size,) == (6,)
     n, j = env.num_users, env.num_subcarriers
     assert s.obs.first.shape == (env.first_obs_size,) == (n + j * (n + 1) + n,)
@@ -137,7 +140,7 @@ def test_vmapped_rollout_under_scan(env):
         def body(s, k):
             s = env.step(s, env.random_action(k))
             return s, s.reward_base
-        s = env.reset(key)
+        s = env.reset(key, W)
         return jax.lax.scan(body, s, jax.random.split(key, 50))[1]
 
     r = jax.jit(jax.vmap(rollout))(jax.random.split(jax.random.PRNGKey(0), 256))
@@ -154,6 +157,7 @@ def test_vmapped_rollout_under_scan(env):
      ("cartpole", {"drop_on_outage": "yes"}, "drop_on_outage"),
      ("cartpole", {"num_subcarriers": -2}, "num_subcarriers")],
 )
+
 def test_bad_config_is_one_clear_error(name, kwargs, key):
     with pytest.raises(ConfigError, match=key) as e:
         make_env(name, **kwargs)

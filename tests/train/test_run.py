@@ -1,19 +1,26 @@
-"""Run management: resume equals uninterrupted, the CLI's error contract, and a tiny
-training that must learn (well above a random policy)."""
+"""Run management: resume equals uninterrupted, the CLI's error contract, the divergence
+guard, and a tiny training that must learn (well above a random policy)."""
 
+import dataclasses
 import json
 import os
 import subprocess
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxcsdac.train.run
+from jaxcsdac.cli import run_cli
 from jaxcsdac.config import ConfigError
 from jaxcsdac.envs import make_env
 from jaxcsdac.evaluate import run_episodes
+from jaxcsdac.train.__main__ import main as train_main
+from jaxcsdac.train.loop import Trainer, make_train
 from jaxcsdac.train.run import resolve_config, train_run
+from jaxcsdac.train.run_folder import RunFolder
 
 TINY = dict(env="cartpole", num_envs=16, unroll_length=16, total_env_steps=16 * 16 * 6,
             update_epochs=2, num_minibatches=2, hidden=[16, 16], log_every=2,
@@ -28,43 +35,46 @@ def rows(run_dir):
     return out
 
 
+class Killed(Exception):
+    pass
+
+
+def kill_after(chunks):
+    calls = []
+
+    def progress(_):
+        calls.append(1)
+        if len(calls) >= chunks:
+            raise Killed
+
+    return progress
+
+
 @pytest.mark.timeout(900)
 def test_interrupted_and_resumed_equals_uninterrupted(tmp_path):
     full = train_run(resolve_config({**TINY, "run_dir": str(tmp_path / "full")}))
     part = str(tmp_path / "part")
-    train_run(resolve_config({**TINY, "run_dir": part}), stop_after=2)  # "killed"
+    with pytest.raises(Killed):  # killed after its second chunk was logged and saved
+        train_run(resolve_config({**TINY, "run_dir": part}), progress_fn=kill_after(2))
     assert len(rows(part)) == 4
     with pytest.raises(ConfigError, match="resume=true"):
-        resolve_and_run = resolve_config({**TINY, "run_dir": part})
-        train_run(resolve_and_run)
+        train_run(resolve_config({**TINY, "run_dir": part}))
     resumed = train_run(resolve_config({**TINY, "run_dir": part, "resume": True}))
     assert rows(part) == rows(full["run_dir"])
-    for a, b in zip(jax.tree.leaves(full["state"].params),
-                    jax.tree.leaves(resumed["state"].params), strict=True):
+    for a, b in zip(jax.tree.leaves(full["state"]), jax.tree.leaves(resumed["state"]),
+                    strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert resumed["eval"]["mean"] == full["eval"]["mean"]
-    for name in ("config.yaml", "eval.json", "figures/learning_curves.png",
-                 "figures/state_response.png", "figures/input_and_updates.png",
-                 "figures/downlink_power.png"):
-        assert os.path.exists(os.path.join(part, name)), name
+    assert os.path.exists(os.path.join(part, "config.yaml"))
     assert any(n.startswith("events") for n in os.listdir(os.path.join(part, "tensorboard")))
-    with open(os.path.join(part, "eval.json")) as f:
-        ev = json.load(f)
-    assert ev["episodes"] == 3 and len(ev["per_episode"]) == 3
-    assert set(ev["mean"]) >= {"episode_length", "updates", "delivered_updates", "violations",
-                               "mean_power_w", "control_return", "network_return",
-                               "qos_ratio"}
 
 
 def test_resume_with_changed_config_is_refused(tmp_path):
-    run_dir = tmp_path / "r"
-    run_dir.mkdir()
-    from jaxcsdac.train.run import prepare_run_dir, save_config
-
-    save_config(resolve_config({**TINY, "run_dir": str(run_dir)}), str(run_dir))
+    folder = RunFolder(str(tmp_path / "r"))
+    os.makedirs(folder.path)
+    folder.save_config(resolve_config({**TINY, "run_dir": folder.path}))
     with pytest.raises(ConfigError, match="mu1"):
-        prepare_run_dir(resolve_config({**TINY, "run_dir": str(run_dir), "resume": True,
-                                        "mu1": 0.7}))
+        folder.prepare(resolve_config({**TINY, "run_dir": folder.path, "resume": True,
+                                       "mu1": 0.7}))
 
 
 def cli(*args, module="jaxcsdac.train", timeout=120):
@@ -114,7 +124,7 @@ def test_tiny_budget_learns_via_cli(tmp_path):
         trained = json.load(f)["mean"]
     env = make_env("cartpole")
     random_per, _ = run_episodes(env, lambda s, k: env.random_action(k),
-                                 jax.random.PRNGKey(0), 20)
+                                 jax.random.PRNGKey(0), 20, resolve_config({}).weights)
     random_len = float(np.mean(random_per["episode_length"]))
     assert trained["episode_length"] > 3 * random_len, (trained, random_len)
     ev = cli(f"run_dir={run_dir}", "episodes=5", module="jaxcsdac.evaluate", timeout=300)
@@ -149,20 +159,43 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(tmp_path):
     assert rows(part) == rows(tmp_path / "full")
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class NaNAt(Trainer):
+    """A test-only trainer whose loss becomes NaN at one iteration (fault injection)."""
+
+    nan_at: int = -1
+
+    def iteration(self, ts):
+        new, metrics = super().iteration(ts)
+        bad = ts.iteration == self.nan_at
+        return new, {**metrics, "loss_v0": jnp.where(bad, jnp.nan, metrics["loss_v0"])}
+
+
 @pytest.mark.timeout(600)
-def test_nan_stops_the_run_naming_iteration_and_quantity(tmp_path):
+def test_nan_stops_the_run_naming_iteration_and_quantity(tmp_path, monkeypatch, capsys):
     run_dir = tmp_path / "nan"
     args = [f"{k}={v}" for k, v in TINY.items() if k != "hidden"] + ["hidden=[16,16]"]
-    out = cli(*args, "inject_nan_at=3", f"run_dir={run_dir}", timeout=500)
-    assert out.returncode == 2, out.stderr[-2000:]
-    err = [line for line in out.stderr.strip().splitlines() if line.startswith("error")]
-    assert len(err) == 1 and "iteration 4" in err[0] and "not finite" in err[0], out.stderr
-    assert "loss" in err[0] or "return" in err[0] or "delta" in err[0]
-    assert "Traceback" not in out.stderr
+    monkeypatch.setattr(jaxcsdac.train.run, "make_train",
+                        lambda cfg: NaNAt(**vars(make_train(cfg)), nan_at=3))
+    assert run_cli(train_main, [*args, f"run_dir={run_dir}"]) == 1
+    err = [line for line in capsys.readouterr().err.strip().splitlines()
+           if line.startswith("error")]
+    assert err == ["error: training diverged: loss_v0 is not finite at iteration 4; the last "
+                   "good checkpoint is kept"]
     steps = sorted(int(n) for n in os.listdir(run_dir / "checkpoints") if n.isdigit())
     assert steps == [2]  # the last good checkpoint; the diverged chunk was not saved
     assert len(rows(run_dir)) == 2
-    # resuming without the fault continues from the good checkpoint to the end
-    ok = cli(*args, f"run_dir={run_dir}", "resume=true", timeout=500)
-    assert ok.returncode == 0, ok.stderr[-2000:]
+    # resuming without the fault continues from the good checkpoint to the end, evaluates
+    monkeypatch.undo()
+    assert run_cli(train_main, [*args, f"run_dir={run_dir}", "resume=true"]) == 0
     assert len(rows(run_dir)) == 6
+    for name in ("eval.json", "figures/learning_curves.png", "figures/state_response.png",
+                 "figures/input_and_updates.png", "figures/downlink_power.png",
+                 "figures/recovery.png"):
+        assert os.path.exists(run_dir / name), name
+    with open(run_dir / "eval.json") as f:
+        ev = json.load(f)
+    assert ev["episodes"] == 3 and len(ev["per_episode"]) == 3
+    assert set(ev["mean"]) >= {"episode_length", "updates", "delivered_updates", "violations",
+                               "mean_power_w", "control_return", "network_return",
+                               "qos_ratio"}

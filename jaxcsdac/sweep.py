@@ -1,0 +1,191 @@
+"""A mu-grid run (Section IV's sweep): train every batch of points (``train.grid``), test
+each point on the standard episodes and the UUB recovery test as one sharded program, and
+summarize the folder: ``grid_points.jsonl`` (one row per point and seed, appended as batches
+finish, so that a resumed grid skips them), ``grid.csv`` (mean and std over seeds per weight
+triple), ``pareto.csv`` (Definition 2's non-dominated points in (updates, power) among those
+without failed episodes) and ``figures/pareto_front.png``.
+
+CLI: ``python -m jaxcsdac.train env=cartpole grid.mu1=logspace(0.01,100,25) grid.seeds=5``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import time
+from collections.abc import Callable
+
+import jax
+import numpy as np
+from jax.sharding import Mesh
+from tqdm import tqdm
+
+from jaxcsdac import plots
+from jaxcsdac.evaluate import (
+    EVAL_METRICS,
+    EVAL_SEED,
+    RECOVERY_SEED,
+    agent_policy,
+    episode_rollouts,
+    recovery_rollouts,
+    recovery_summary,
+    summarize,
+)
+from jaxcsdac.metrics import aggregate, pareto_rows, weight_key
+from jaxcsdac.train.config import TrainConfig
+from jaxcsdac.train.grid import (
+    GridConfig,
+    GridPoint,
+    GridPrograms,
+    batch_layout,
+    check_grid_resume,
+    grid_mesh,
+    grid_points,
+    sharded,
+    train_batch,
+)
+from jaxcsdac.train.host_loop import divergence
+from jaxcsdac.train.loop import Trainer, make_train
+from jaxcsdac.train.run_folder import RunFolder, prepare_run_folder
+
+
+def evaluation_program(trainer: Trainer, mesh: Mesh, episodes: int) -> Callable:
+    """(stacked TrainState, Weights) -> per-episode metrics {name: (G, E)}, with under
+    "recovery" the displaced episodes' of the UUB recovery test; sharded as the training."""
+
+    def one(ts, weights):
+        policy = agent_policy(trainer, ts, deterministic=True)
+        per, _ = episode_rollouts(trainer.env, policy, jax.random.PRNGKey(EVAL_SEED),
+                                  episodes, weights)
+        per["recovery"] = recovery_rollouts(
+            trainer.env, policy, jax.random.PRNGKey(RECOVERY_SEED), episodes, weights)
+        return per
+
+    return sharded(one, mesh)
+
+
+def point_row(point: GridPoint, index: int, per: dict, rows: list[dict],
+              episode_length: int) -> dict:
+    """One grid_points.jsonl row: the point, its test summary, its recovery block and its
+    training's end (final return and lambda, divergence)."""
+    per = dict(per)
+    recovery = per.pop("recovery", None)
+    summary = summarize(per, episode_length)
+    row = {"point": index, **dataclasses.asdict(point),
+           "episodes": summary["episodes"],
+           "failed_episodes": summary["episodes"] - summary["full_length_episodes"],
+           "diverged": divergence(rows),
+           "final_return": rows[-1]["return"] if rows else None,
+           "final_lambda": rows[-1]["lambda"] if rows else None,
+           "last_violation_step": summary["last_violation_step"]}
+    for k in EVAL_METRICS:
+        v = summary["mean"][k]
+        row[k] = v if math.isfinite(v) else None
+    if recovery is not None:
+        block = recovery_summary(recovery, episode_length, rows=False)
+        block["mean"] = {k: (v if math.isfinite(v) else None)
+                         for k, v in block["mean"].items()}
+        row["recovery"] = block
+    return row
+
+
+def write_csv(path: str, rows: list[dict]) -> None:
+    with open(path + ".tmp", "w", newline="") as f:
+        if rows:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    os.replace(path + ".tmp", path)
+
+
+def write_outputs(folder: RunFolder, point_rows: list[dict]) -> dict:
+    """grid.csv, pareto.csv and the front's figure from the evaluated points."""
+    rows = aggregate(point_rows)
+    front = pareto_rows(rows)
+    write_csv(folder.grid_csv, rows)
+    write_csv(folder.pareto_csv, front)
+    plots.pareto_front(rows, front, folder.figure("pareto_front.png"))
+    return {"grid": rows, "pareto": front}
+
+
+def grid_run(cfg: TrainConfig, grid: GridConfig,
+             progress_fn: Callable[[dict], None] | None = None) -> dict:
+    """Trains and evaluates the whole grid into ``cfg.run_dir``; returns
+    {"run_dir", "points", "grid", "pareto", "wall_s"}.
+
+    Batches of ``grid.batch_size`` points run one after another, each as one sharded
+    program (``train.grid.batch_layout``). Within a batch, chunks of ``log_every``
+    iterations report progress and checkpoint the stacked state; a resumed grid skips
+    evaluated batches and restores the interrupted one. ``progress_fn`` gets {"points",
+    "steps", "sps", "rows"} after each chunk (an exception there stops the grid as a kill
+    would)."""
+    t_start = time.perf_counter()
+    points = grid_points(cfg, grid)
+    mesh = grid_mesh(grid.devices)
+    ndev = mesh.devices.size
+    batch = batch_layout(len(points), grid, ndev)
+    folder = prepare_run_folder(cfg)
+    check_grid_resume(folder, grid, cfg.resume)
+    trainer = make_train(cfg)
+    folder.save_config(cfg)
+    programs = GridPrograms(trainer, mesh)
+    evaluate = evaluation_program(trainer, mesh, cfg.eval_episodes)
+    done_rows = folder.read_point_rows() if cfg.resume else []
+    done = {r["point"] for r in done_rows}
+    per_point = cfg.num_iterations * cfg.steps_per_iteration
+    bar = tqdm(total=len(points) * per_point, unit="step", unit_scale=True,
+               dynamic_ncols=True, disable=not cfg.progress, initial=len(done) * per_point)
+    try:
+        for b0 in range(0, len(points), batch):
+            idx = list(range(b0, min(b0 + batch, len(points))))
+            if all(i in done for i in idx):
+                continue
+            padded = [points[i] for i in idx + [idx[-1]] * (batch - len(idx))]
+
+            def on_chunk(steps, sps, last, idx=idx):
+                bar.update(steps)
+                if not last:
+                    return
+                bar.set_postfix_str(
+                    f"points {idx[0]}-{idx[-1]} "
+                    f"ret {np.mean([r['return'] or 0 for r in last]):.1f} "
+                    f"upd/ep {np.mean([r['updates_per_episode'] or 0 for r in last]):.1f} "
+                    f"sps {sps:.0f}", refresh=False)
+                if progress_fn is not None:
+                    progress_fn({"points": idx, "iteration": last[0]["iteration"],
+                                 "sps": sps, "rows": last})
+
+            ts, weights, history = train_batch(programs, cfg, padded, idx,
+                                               folder.batch(b0 // batch), on_chunk)
+            per = jax.tree.map(np.asarray, evaluate(ts, weights))
+            rows = [point_row(padded[slot], i, jax.tree.map(lambda v, s=slot: v[s], per),
+                              history[slot], trainer.env.episode_length)
+                    for slot, i in enumerate(idx)]
+            folder.append_point_rows(rows)
+            done_rows += rows
+    finally:
+        bar.close()
+    done_rows = sorted({r["point"]: r for r in done_rows}.values(), key=lambda r: r["point"])
+    out = write_outputs(folder, done_rows)
+    wall = time.perf_counter() - t_start
+    folder.write_json(folder.timing, {
+        "grid_run_wall_s": wall, "points": len(points), "batch_size": batch, "devices": ndev,
+        "backend": jax.default_backend(), "resumed": bool(cfg.resume)})
+    return {"run_dir": folder.path, "points": done_rows, **out, "wall_s": wall}
+
+
+def format_grid_table(grid_rows: list[dict], front: list[dict], run_dir: str = "") -> str:
+    """The grid as a text table (mean over seeds), Pareto-optimal rows starred."""
+    on_front = {weight_key(r) for r in front}
+    head = (f"{'':1} {'mu1':>8} {'mu2':>8} {'mu3':>8} {'updates':>9} {'power_w':>10} "
+            f"{'viol':>7} {'return':>8} {'failed':>6}")
+    lines = [f"grid ({run_dir}): {len(grid_rows)} weight triples, * = Pareto-optimal", head]
+    for r in grid_rows:
+        star = "*" if weight_key(r) in on_front else ""
+        lines.append(f"{star:1} {r['mu1']:>8.3g} {r['mu2']:>8.3g} {r['mu3']:>8.3g} "
+                     f"{r['updates_mean']:>9.2f} {r['mean_power_w_mean']:>10.3e} "
+                     f"{r['violations_mean']:>7.1f} {r['control_return_mean']:>8.1f} "
+                     f"{r['failed_episodes']:>6d}")
+    return "\n".join(lines)
