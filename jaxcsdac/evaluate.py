@@ -1,6 +1,6 @@
-"""Test episodes (SPEC §9): N episodes of ``episode_length`` steps, per-episode metrics,
-their mean and std, and the figures. Any policy over the env state can be evaluated the
-same way (the trained CSDAC agent, or a baseline).
+"""Test episodes (the paper's Section IV): N episodes of ``episode_length`` steps,
+per-episode metrics, their mean and std, and the figures. Any policy over the env state can
+be evaluated the same way (the trained CSDAC agent, or a baseline).
 
 The UUB recovery test (the paper's Definition 3): ``recovery_episodes`` more episodes that
 start displaced outside the constraint's bound, each recording ``recovery_steps``, the steps
@@ -12,8 +12,6 @@ CLI: ``python -m jaxcsdac.evaluate run_dir=DIR [episodes=50] [recovery_episodes=
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Callable
 
 import jax
@@ -34,6 +32,7 @@ from jaxcsdac.train.loop import (
 )
 from jaxcsdac.train.records import read_metrics
 from jaxcsdac.train.run import load_run
+from jaxcsdac.train.run_folder import RunFolder
 
 Policy = Callable[[ICPSState, jax.Array], ICPSAction]
 EVAL_METRICS = ("episode_length", "updates", "delivered_updates", "violations",
@@ -257,18 +256,15 @@ def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes
         summary["recovery"], rec_trace = run_recovery(trainer.env, policy, recovery_episodes,
                                                       weights)
     if run_dir is not None:
-        with open(os.path.join(run_dir, "eval.json"), "w") as f:
-            json.dump(summary, f, indent=1)
-
-        figs = os.path.join(run_dir, "figures")
-        os.makedirs(figs, exist_ok=True)
+        folder = RunFolder(run_dir)
+        folder.write_json(folder.eval, summary)
         trace = jax.tree.map(np.asarray, trace)
-        plots.episode_figures(trace, trainer.env, figs)
+        plots.episode_figures(trace, trainer.env, folder.figures())
         if rec_trace is not None:
             plots.recovery_figure(jax.tree.map(np.asarray, rec_trace), trainer.env,
-                                  os.path.join(figs, "recovery.png"))
+                                  folder.figure("recovery.png"))
         if metrics_rows:
-            plots.learning_curves(metrics_rows, os.path.join(figs, "learning_curves.png"))
+            plots.learning_curves(metrics_rows, folder.figure("learning_curves.png"))
     return summary
 
 

@@ -1,4 +1,4 @@
-"""The paper's experiments (SPEC §9) in one command, on the same envs and test protocol:
+"""The paper's experiments (Section IV) in one command, on the same envs and test protocol:
 
     python -m jaxcsdac.paper [out=runs/paper] [seeds=3] [parts=[cartpole,ant]] [readme=README.md]
 
@@ -39,15 +39,16 @@ from jaxcsdac.evaluate import (
     run_recovery,
     summarize,
 )
-from jaxcsdac.report import replace_block
+from jaxcsdac.report import figure_home, replace_block
 from jaxcsdac.sweep import grid_run
 from jaxcsdac.train.grid import GridConfig, load_grid_point, point_metrics
 from jaxcsdac.train.run import resolve_config
+from jaxcsdac.train.run_folder import RunFolder
 
 TABLE_METRICS = ("updates", "delivered_updates", "mean_power_w", "mean_bs_power_w",
                  "violations", "episode_length", "control_return", "network_return",
                  "qos_ratio")
-# SPEC §9: the paper's headline numbers (reproduced in kind, not to the digit).
+# Section IV: the paper's headline numbers (reproduced in kind, not to the digit).
 PAPER = {
     "cartpole": {"csdac_updates": 46, "model_based_updates": 102,
                  "update_reduction": 0.55, "power_reduction": 0.64},
@@ -149,7 +150,6 @@ def _from_summary(summaries: list[dict]) -> dict:
 
 def _train_seeds(cfg: PaperConfig, name: str, overrides: dict,
                  seeds: int) -> tuple[dict, str]:
-
     run_dir = os.path.join(cfg.out, name)
     tcfg = resolve_config({**overrides, **cfg.train, "run_dir": run_dir,
                            "eval_episodes": cfg.episodes,
@@ -166,9 +166,8 @@ def _point_figures(run_dir: str) -> None:
     trainer, ts, _ = load_grid_point(run_dir, 0)
     _, trace = run_episodes(trainer.env, agent_policy(trainer, ts),
                             jax.random.PRNGKey(EVAL_SEED), 4, trainer.default_hparams())
-    figs = os.path.join(run_dir, "figures")
-    os.makedirs(figs, exist_ok=True)
-    plots.episode_figures(jax.tree.map(np.asarray, trace), trainer.env, figs)
+    plots.episode_figures(jax.tree.map(np.asarray, trace), trainer.env,
+                          RunFolder(run_dir).figures())
 
 
 def run_cartpole(cfg: PaperConfig) -> dict:
@@ -199,9 +198,8 @@ def run_cartpole(cfg: PaperConfig) -> dict:
     res["model_based"] = _from_summary([summary])
     res["model_based"]["sigma"] = cfg.sigma
     res["model_based"]["eval_wall_s"] = time.perf_counter() - t0
-    figs = os.path.join(cfg.out, "cartpole-model-based", "figures")
-    os.makedirs(figs, exist_ok=True)
-    plots.episode_figures(jax.tree.map(np.asarray, trace), env, figs)
+    plots.episode_figures(jax.tree.map(np.asarray, trace), env,
+                          RunFolder(os.path.join(cfg.out, "cartpole-model-based")).figures())
     c, m = res["csdac"], res["model_based"]
     res["margins_vs_model_based"] = {
         "update_reduction": 1 - c["updates"]["mean"] / m["updates"]["mean"],
@@ -229,7 +227,7 @@ def run_ant(cfg: PaperConfig) -> dict:
     summaries, walls = [], []
     for s in range(cfg.sac_seeds):
         run_dir = os.path.join(cfg.out, f"ant-sac-seed{s}")
-        saved = os.path.join(run_dir, "eval.json")
+        saved = RunFolder(run_dir).eval
         if cfg.resume and os.path.exists(saved):
             with open(saved) as f:
                 summaries.append(json.load(f))
@@ -351,7 +349,6 @@ def figures(results: dict, out: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-
     figs = os.path.join(out, "figures")
     os.makedirs(figs, exist_ok=True)
     for part, keys in (("cartpole", ("updates", "mean_power_w", "mean_bs_power_w")),
@@ -372,10 +369,9 @@ def figures(results: dict, out: str) -> None:
         fig.savefig(os.path.join(figs, f"{part}_methods.png"), dpi=110)
         plt.close(fig)
     if "ant" in results:
-
         curves = {}
         for label, name in (("CSDAC", "ant-csdac"), ("lambda = 0", "ant-lambda0")):
-            if os.path.exists(os.path.join(out, name, "timing.json")):
+            if os.path.exists(RunFolder(os.path.join(out, name)).timing):
                 curves[label] = point_metrics(os.path.join(out, name), 0)
         if curves:
             plots.compare_curves(curves, os.path.join(figs, "ant_learning_curves.png"),
@@ -410,14 +406,11 @@ def run_paper(cfg: PaperConfig) -> dict:
     figures(results, cfg.out)
     if cfg.readme:
 
-
         with open(cfg.readme) as f:
             text = f.read()
         with open(cfg.readme, "w") as f:
             f.write(replace_block(text, cfg.block, md))
-        here = os.path.dirname(os.path.abspath(cfg.readme))
-        # a page inside docs/ keeps its figures beside it, the README in its docs/
-        docs = here if os.path.basename(here) == "docs" else os.path.join(here, "docs")
+        docs, _ = figure_home(cfg.readme)
         for name in FIGURES:  # the figures the page shows, as docs/BLOCK_NAME.png
             src = os.path.join(cfg.out, "figures", name)
             if os.path.isdir(docs) and os.path.exists(src):

@@ -21,14 +21,13 @@ import shutil
 import statistics
 import sys
 
-import yaml
-
 from jaxcsdac.agents.csdac import AgentConfig
 from jaxcsdac.config import INT32_MAX, INT32_MIN, ConfigError, describe_field, field_specs
 from jaxcsdac.envs import env_configs, plant_config_class
 from jaxcsdac.envs.icps import ICPSConfig
 from jaxcsdac.envs.ofdma import NetworkConfig
 from jaxcsdac.evaluate import EVAL_METRICS, format_recovery, pool_recovery
+from jaxcsdac.metrics import weight_key
 from jaxcsdac.plots import compare_curves
 from jaxcsdac.train.config import TrainConfig
 from jaxcsdac.train.grid import point_metrics
@@ -38,12 +37,9 @@ from jaxcsdac.train.run_folder import RunFolder
 
 
 def results_markdown(run_dir: str) -> str:
-    with open(os.path.join(run_dir, "eval.json")) as f:
-        ev = json.load(f)
-    timing = {}
-    if os.path.exists(os.path.join(run_dir, "timing.json")):
-        with open(os.path.join(run_dir, "timing.json")) as f:
-            timing = json.load(f)
+    folder = RunFolder(run_dir)
+    ev = folder.read_json(folder.eval)
+    timing = folder.read_json(folder.timing) if os.path.exists(folder.timing) else {}
     lines = [f"| metric (per test episode, {ev['episodes']} episodes) | mean | std |",
              "|---|---|---|"]
     for k in EVAL_METRICS:
@@ -91,19 +87,26 @@ def config_keys_markdown(env: str = "cartpole") -> str:
     return "\n".join(lines)
 
 
-def grid_markdown(run_dir: str, readme_dir: str) -> str:
+def figure_home(page: str) -> tuple[str, str]:
+    """Where a page's figures go and how it links them: beside a page inside ``docs/``,
+    else in the ``docs/`` beside it. Returns (folder, link prefix)."""
+    here = os.path.dirname(os.path.abspath(page))
+    if os.path.basename(here) == "docs":
+        return here, ""
+    return os.path.join(here, "docs"), "docs/"
+
+
+def grid_markdown(run_dir: str, page: str) -> str:
     """A grid run's table (mean ± std over seeds per weight triple, Pareto-optimal rows in
-    bold) and its front figure, copied to ``docs/`` beside the README."""
-    with open(os.path.join(run_dir, "grid.csv")) as f:
+    bold) and its front figure, copied where ``page`` keeps its figures."""
+    folder = RunFolder(run_dir)
+    with open(folder.grid_csv) as f:
         rows = list(csv.DictReader(f))
-    with open(os.path.join(run_dir, "pareto.csv")) as f:
-        front = {(r["mu1"], r["mu2"], r["mu3"]) for r in csv.DictReader(f)}
-    with open(os.path.join(run_dir, "grid.yaml")) as f:
-        grid = yaml.safe_load(f)
-    with open(os.path.join(run_dir, "config.yaml")) as f:
-        cfg = yaml.safe_load(f)
-    with open(os.path.join(run_dir, "timing.json")) as f:
-        timing = json.load(f)
+    with open(folder.pareto_csv) as f:
+        front = {weight_key(r) for r in csv.DictReader(f)}
+    grid = folder.read_yaml(folder.grid_config)
+    cfg = folder.read_yaml(folder.config)
+    timing = folder.read_json(folder.timing)
     axes = " ".join(f"grid.{k}={json.dumps(grid[k]).replace(' ', '')}"
                     for k in ("mu1", "mu2", "mu3") if grid[k])
     lines = [f"`python -m jaxcsdac.train env={cfg['env']} total_env_steps="
@@ -120,18 +123,18 @@ def grid_markdown(run_dir: str, readme_dir: str) -> str:
         return f"{fmt.format(float(r[k + '_mean']))} ± {fmt.format(float(r[k + '_std']))}"
 
     for r in rows:
-        on = (r["mu1"], r["mu2"], r["mu3"]) in front
+        on = weight_key(r) in front
         b = "**" if on else ""
         lines.append(f"| {b}{float(r['mu1']):.3g}{b} | {float(r['mu2']):.3g} | "
                      f"{float(r['mu3']):.3g} | {b}{pm(r, 'updates', '{:.1f}')}{b} | "
                      f"{b}{pm(r, 'mean_power_w', '{:.3g}')}{b} | "
                      f"{pm(r, 'mean_bs_power_w', '{:.4g}')} | {pm(r, 'violations', '{:.1f}')} "
                      f"| {pm(r, 'control_return', '{:.1f}')} | {r['failed_episodes']} |")
-    docs = os.path.join(readme_dir, "docs")
+    docs, link = figure_home(page)
     fig = os.path.join(run_dir, "figures", "pareto_front.png")
     if os.path.isdir(docs) and os.path.exists(fig):
         shutil.copy(fig, os.path.join(docs, "grid_pareto_front.png"))
-        lines += ["", "![Pareto front of the grid](docs/grid_pareto_front.png)"]
+        lines += ["", f"![Pareto front of the grid]({link}grid_pareto_front.png)"]
     return "\n".join(lines)
 
 
@@ -165,9 +168,10 @@ def run_row(run_dir: str) -> dict:
     or a single run's mean ± std over its test episodes; with the final training lambda."""
     tcfg = load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
     metrics = (*EVAL_METRICS, "final_lambda")
-    if os.path.exists(os.path.join(run_dir, "grid_points.jsonl")):
-        rows = RunFolder(run_dir).read_point_rows()
-        if len({(r["mu1"], r["mu2"], r["mu3"]) for r in rows}) != 1:
+    folder = RunFolder(run_dir)
+    if os.path.exists(folder.grid_points):
+        rows = folder.read_point_rows()
+        if len({weight_key(r) for r in rows}) != 1:
             raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
                              "use `report README.md NAME RUN_DIR` for its table")
         vals = {k: [r[k] for r in rows] for k in metrics}
@@ -178,8 +182,7 @@ def run_row(run_dir: str) -> dict:
                    episodes=sum(r["episodes"] for r in rows))
         row["recovery"] = pool_recovery([r.get("recovery") for r in rows])
     else:
-        with open(os.path.join(run_dir, "eval.json")) as f:
-            ev = json.load(f)
+        ev = folder.read_json(folder.eval)
         row = {k: (ev["mean"][k], ev["std"][k]) for k in EVAL_METRICS}
         row["final_lambda"] = (read_metrics(run_dir)[-1]["lambda"], 0.0)
         row["last_violation"] = _latest([ev.get("last_violation_step", "n/a")])
@@ -227,7 +230,7 @@ def run_curves(run_dir: str) -> dict[str, list[dict]]:
     ({"seed S": rows}, with the weights in the name where they differ)."""
 
     load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
-    if not os.path.exists(os.path.join(run_dir, "grid.yaml")):
+    if not os.path.exists(RunFolder(run_dir).grid_config):
         return {"": read_metrics(run_dir)}
     points = RunFolder(run_dir).read_point_rows()
     if not points:  # an unfinished grid: its first point's log
@@ -283,7 +286,6 @@ def replace_block(text: str, name: str, body: str) -> str:
 
 def main(argv: list[str]) -> int:
     if argv and argv[0] == "compare" and len(argv) >= 3:
-
         runs = labelled_runs(argv[2:])
         curves = {}
         for label, run_dir in runs.items():
@@ -315,8 +317,8 @@ def main(argv: list[str]) -> int:
     if source.endswith(".md"):  # a table a benchmark wrote
         with open(source) as f:
             body = f.read().strip()
-    elif os.path.exists(os.path.join(source, "grid.csv")):
-        body = grid_markdown(source, os.path.dirname(os.path.abspath(readme)))
+    elif os.path.exists(RunFolder(source).grid_csv):
+        body = grid_markdown(source, readme)
     else:
         body = results_markdown(source)
     with open(readme) as f:

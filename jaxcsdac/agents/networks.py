@@ -94,7 +94,7 @@ class SubcarrierPolicy(nn.Module):
 
 @dataclasses.dataclass(frozen=True)
 class NetworkSizes:
-    """What the agent knows of the env: sizes only (SPEC §2)."""
+    """What the agent knows of the env: sizes only (docs/design.md)."""
 
     base_obs: int
     control: int

@@ -1,6 +1,6 @@
-"""Baselines of SPEC §9 that are not CSDAC: the model-based disjoint design for cart-pole
-(LQR + Luo's event trigger + minimum-power allocation), and unconstrained RL: Brax's SAC
-on the env's Brax interface (``sac``)."""
+"""Baselines of the paper's Section IV that are not CSDAC: the model-based disjoint design
+for cart-pole (LQR + Luo's event trigger + minimum-power allocation), and unconstrained RL:
+Brax's SAC on the env's Brax interface (``sac``)."""
 
 from jaxcsdac.baselines.allocation import Allocation, AllocationConfig, allocate
 from jaxcsdac.baselines.etc import ETCConfig, etc_trigger

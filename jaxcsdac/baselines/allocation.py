@@ -1,8 +1,8 @@
 """Minimum-power downlink allocation under the rate constraints, in the kind of Kai et al.
 2019: alternate sub-carrier assignment and power allocation until the assignment settles
-(SPEC §9's model-based baseline; the paper solved the power step with MATLAB/CVX).
+(the paper's model-based baseline, Section IV-A; the paper solved the power step with MATLAB/CVX).
 
-The downlink of SPEC §4 has no interference between sub-carriers, and every user's
+The downlink (the paper's Section II-A) has no interference between sub-carriers, and every user's
 requirement fits one sub-carrier (9 users share 8, so none can be spared for a second), so
 each step has a closed form:
 

@@ -1,4 +1,5 @@
-"""The periodic event-triggered rule of Luo et al. 2019 (SPEC §9's model-based baseline).
+"""The periodic event-triggered rule of Luo et al. 2019 (the paper's model-based baseline,
+Section IV-A).
 
 Every control step (the period is the env's tau) the controller compares the plant state
 x[k] with x_s, the state at which the actuator's held input was computed (the state at the

@@ -1,4 +1,5 @@
-"""LQR for the cart-pole, the controller of the model-based disjoint baseline (SPEC §9).
+"""LQR for the cart-pole, the controller of the model-based disjoint baseline (the paper's
+Section IV-A).
 
 We linearize **this project's** cart-pole (``cartpole_dynamics``: Gym's equations, Euler
 step tau = 0.02 s, masses from ``CartPoleConfig``) at its upright equilibrium, rather than use
@@ -28,7 +29,7 @@ class LQRConfig:
     """Cost sum_k x' Q x + r F^2, Q = diag(q_x, q_x_dot, q_theta, q_theta_dot), F in newtons.
 
     The defaults weight the pole angle most (the episode ends at |theta| > 0.261 rad) and
-    r so that the initial offsets of SPEC §3.2 (|x_i| <= 0.05) ask for forces well inside
+    r so that the initial offsets of Gym's reset (|x_i| <= 0.05) ask for forces well inside
     force_mag, so that saturation (u clipped to [-1, 1]) rarely binds.
     """
 

@@ -1,4 +1,4 @@
-"""The model-based disjoint baseline for cart-pole (SPEC §9; the paper's comparison,
+"""The model-based disjoint baseline for cart-pole (the paper's comparison in Section IV-A,
 Luo et al. 2019 + Kai et al. 2019): three designs made separately and run together.
 
 * control: LQR on the cart-pole linearized at its own tau (``lqr``), u = clip(-K x /

@@ -1,5 +1,5 @@
-"""Unconstrained RL baseline (SPEC §9): Brax's SAC on this project's ICPS env, through its
-Brax interface (``jaxcsdac.envs.brax_adapter.BraxICPSEnv``).
+"""Unconstrained RL baseline (the paper's Section IV): Brax's SAC on this project's ICPS env,
+through its Brax interface (``jaxcsdac.envs.brax_adapter.BraxICPSEnv``).
 
 SAC learns one policy over the adapter's flat action in [-1, 1]^D (beta, u, the sub-carrier
 logits and the power levels, decoded by ``BraxICPSEnv.decode``) from the summed reward
@@ -45,6 +45,7 @@ from jaxcsdac.envs.brax_adapter import BraxICPSEnv, decode_action
 from jaxcsdac.envs.icps import ICPSState
 from jaxcsdac.evaluate import format_table, run_episodes, summarize
 from jaxcsdac.train.run import resolve_config
+from jaxcsdac.train.run_folder import RunFolder
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,8 +197,8 @@ def evaluate_sac(env: ICPSEnv | BraxICPSEnv, make_policy: Callable, params: Any,
     summary["deterministic"] = deterministic
     if run_dir is not None:
         os.makedirs(run_dir, exist_ok=True)
-        with open(os.path.join(run_dir, "eval.json"), "w") as f:
-            json.dump(summary, f, indent=1)
+        folder = RunFolder(run_dir)
+        folder.write_json(folder.eval, summary)
     return summary
 
 

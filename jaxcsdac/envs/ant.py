@@ -1,4 +1,5 @@
-"""Ant (SPEC §3.3): Brax's ``ant`` model and reward, stepped with MJX (``mujoco.mjx``).
+"""Ant (the paper's Section IV-B): Brax's ``ant`` model and reward, stepped with MJX
+(``mujoco.mjx``).
 
 The model is Brax's ``envs/assets/ant.xml`` loaded the way Brax loads it (joint-less bodies
 fused into their parents) with the solver options Brax sets for its ``mjx`` backend; the

@@ -1,5 +1,5 @@
 """The ICPS env behind Brax's ``Env`` interface, so that Brax's own PPO and SAC can train
-on it as baselines (SPEC §9: unconstrained RL).
+on it as baselines (the paper's Section IV: unconstrained RL).
 
 Brax's learners emit one flat action in [-1, 1]^D, decoded here into the cascade's action:
   a[0] > 0                      -> beta = 1

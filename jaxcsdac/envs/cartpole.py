@@ -1,4 +1,4 @@
-"""Cart-pole (SPEC §3.2): Gym CartPole-v1's equations with a continuous force.
+"""Cart-pole (the paper's Section IV-A): Gym CartPole-v1's equations with a continuous force.
 
 The dynamics are gymnasium's ``CartPoleEnv.step`` (Euler integration) term for term, so that
 ``tests/envs/test_cartpole.py`` can compare them step for step; only the force differs: a
@@ -72,7 +72,7 @@ def cartpole_terminated(state: jax.Array, cfg: CartPoleConfig = CartPoleConfig()
 
 
 def cartpole_constraint(state: jax.Array, cfg: CartPoleConfig = CartPoleConfig()) -> jax.Array:
-    """C = max(|x| - constraint_x, 0) (SPEC §3.2)."""
+    """C = max(|x| - constraint_x, 0) (the paper's Section IV-A)."""
     return jnp.maximum(jnp.abs(state[0]) - cfg.constraint_x, 0.0)
 
 

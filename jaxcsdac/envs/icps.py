@@ -1,4 +1,4 @@
-"""The fused ICPS environment: plant + event trigger + OFDMA downlink (SPEC §3-4).
+"""The fused ICPS environment: plant + event trigger + OFDMA downlink (the paper's Section II-A).
 
 One control step k, in the cascade's order:
   1. the base module chose beta[k] and u[k], the first module A[k] and P[k] (an ICPSAction);

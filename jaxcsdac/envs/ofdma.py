@@ -1,4 +1,4 @@
-"""The single-cell OFDMA downlink of SPEC §4 (the paper's Section II-A, Table II).
+"""The single-cell OFDMA downlink of the paper's Section II-A (Table II).
 
 Users are ordered URLLC first (indices 0..Nc-1, the actuator gateways), then eMBB. An
 assignment ``A`` is a (J,) int vector: ``A[j] = n`` gives sub-carrier j to user n, and

@@ -21,7 +21,7 @@ class PlantStep:
       obs: (obs_size,) observation s^c[k+1].
       reward: control reward R^ctrl[k].
       terminated: 1.0 when the plant left its safe set (no bootstrapping past it).
-      constraint: the stability constraint C(s, a) >= 0 of SPEC §3.
+      constraint: the stability constraint C(s, a) >= 0 of the paper's Section II-B.
     """
 
     state: Any

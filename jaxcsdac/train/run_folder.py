@@ -73,10 +73,14 @@ class RunFolder:
     def pareto_csv(self) -> str:
         return self._at("pareto.csv")
 
+    def figures(self) -> str:
+        """The figures/ folder, created."""
+        os.makedirs(self._at("figures"), exist_ok=True)
+        return self._at("figures")
+
     def figure(self, name: str) -> str:
         """figures/NAME, the folder created."""
-        os.makedirs(self._at("figures"), exist_ok=True)
-        return os.path.join(self.path, "figures", name)
+        return os.path.join(self.figures(), name)
 
     def batch(self, index: int) -> RunFolder:
         """The folder of grid batch ``index`` (its metrics and checkpoints)."""

@@ -157,7 +157,7 @@ def test_fewer_updates_as_sigma_grows(env):
 
 
 def min_snr_float64(p):
-    """(N,) least SNRs by brentq on the float64 formulas of SPEC §4."""
+    """(N,) least SNRs by brentq on the float64 formulas of the paper's Section II-A."""
     w, c, q = p.bandwidth, p.blocklength, p.q_inv
 
     def fbl(s):

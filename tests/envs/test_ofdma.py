@@ -56,7 +56,7 @@ def test_table_ii_in_watts():
 
 
 def test_spec_example_urllc_at_50m_needs_about_0p7_mW():
-    """SPEC §5.2: g/N0 ~ 1.1e3 per watt at 50 m; L_c/T_c needs SNR ~ 0.75 on one sub-carrier."""
+    """Table II: g/N0 ~ 1.1e3 per watt at 50 m; L_c/T_c needs SNR ~ 0.75 on one sub-carrier."""
     p = NetworkParams.from_config(NetworkConfig())
     g = 0.09 * 50.0**-3
     assert g / p.noise_w == pytest.approx(1.14e3, rel=0.01)
