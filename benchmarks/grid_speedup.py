@@ -1,4 +1,4 @@
-"""The grid's speed-up (issue: the mu-grid): G grid points trained as one vmapped program
+"""The grid's speed-up: G grid points trained as one vmapped program
 against the same G points run one after another, and the vmapped grid sharded over 1 against
 2 host devices. Each device count runs in its own process (XLA reads the host device count
 once, at start).

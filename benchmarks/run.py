@@ -12,14 +12,14 @@ Keys (Hydra-style ``key=value``, lists as ``[a,b]``):
   physics=[mjx,native]  Ant physics engines (``env_config.physics``)
   brax=true             run Brax's PPO reference
   out=benchmarks/results
-  readme=null           a README path: also write its ``throughput`` block
+  readme=null           a docs page: also write its ``throughput`` block
   reuse=[]              device counts whose worker JSON already in OUT is reused, not rerun
                         (to finish a run whose other worker failed; the command records it)
 
 Writes OUT/benchmarks.json (every measurement), OUT/benchmarks.md (tables with the machine,
 versions and command) and OUT/steps_per_s.png (steps/s against batch size).
 ``python -m benchmarks.run render [OUT]`` redraws the Markdown and plot from the JSON;
-``python -m benchmarks.run readme README.md [MD]`` writes the README's block from the
+``python -m benchmarks.run readme docs/throughput.md [MD]`` writes that page's block from the
 Markdown. See
 benchmarks/worker.py for what each measurement is and benchmarks/NOTES.md for the findings.
 """
@@ -156,7 +156,7 @@ def _row(rows, **match):
 
 
 def goals(rows: list[dict], refs: list[dict]) -> list[dict]:
-    """Each goal of issue 6 as measured ratios (one line per device count and batch)."""
+    """Each throughput goal as measured ratios (one line per device count and batch)."""
     out = []
     for ref in refs:
         if ref["kind"] != "brax_ppo" or "env_steps_per_s" not in ref:
@@ -217,13 +217,13 @@ def markdown(report: dict) -> str:
     m, v = report["machine"], report["versions"]
     lines = [
         "# Throughput benchmarks", "",
-        f"Command: `{report['command']}` ({report['date']}, {report['wall_s']:.0f} s).", "",
+        f"Command: `{report['command']}`.", "",
         f"Machine: {m['cpu']}, {m['cores']} cores, "
         f"{_fmt(m['memory_gb'], 0)} GB, {m['system']} ({m['arch']}); CPU backend.", "",
         "Versions: " + ", ".join(f"{k} {val}" for k, val in v.items() if val), "",
         "env steps/s: control steps of one env per second (Ant: 5 physics steps each); physics "
         "steps/s: MuJoCo steps of one env per second. Medians of interleaved calls.", "",
-        "## Goals (issue 6)", "",
+        "## Goals", "",
         "| goal | devices | batch | env / physics | measured | target | met | from |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -310,7 +310,7 @@ def plot(report: dict, path: str) -> None:
 
 
 def readme_block(md: str) -> str:
-    """The README's ``throughput`` block: benchmarks.md without its title,
+    """The ``throughput`` block of a docs page: benchmarks.md without its title,
     its sections as bold captions."""
     keep: list[str] = []
     for line in md.splitlines():
@@ -335,9 +335,9 @@ def write_readme(readme: str, md_path: str) -> None:
 
 
 def main(argv: list[str]) -> int:
-    if argv and argv[0] == "readme":  # python -m benchmarks.run readme README.md [MD]
+    if argv and argv[0] == "readme":  # python -m benchmarks.run readme docs/throughput.md [MD]
         md = argv[2] if len(argv) > 2 else os.path.join(DEFAULTS["out"], "benchmarks.md")
-        write_readme(argv[1] if len(argv) > 1 else "README.md", md)
+        write_readme(argv[1] if len(argv) > 1 else "docs/throughput.md", md)
         return 0
     if argv and argv[0] == "render":  # python -m benchmarks.run render [OUT]: md + png again
         out = argv[1] if len(argv) > 1 else DEFAULTS["out"]

@@ -5,7 +5,7 @@ value fails with one readable line naming the key before anything is traced or c
 
 Each field's allowed values are declared once, as a ``Spec`` in the field's metadata
 (``param(default, ge=0)``) or, for a dataclass defined elsewhere, registered with
-``register_specs``. ``check_fields`` (the validation) and the README's table of keys
+``register_specs``. ``check_fields`` (the validation) and the table of keys in docs/config.md
 (``jaxcsdac.report keys``) both read ``field_specs``, so the two cannot drift apart.
 """
 
@@ -140,7 +140,7 @@ class Spec:
             raise ConfigError(f"{name}: must {what} {shown}, got {value!r}")
 
     def describe(self) -> str:
-        """The allowed values in words (the README's ``allowed`` column)."""
+        """The allowed values in words (the ``allowed`` column of docs/config.md)."""
         parts = []
         if self.choices is not None:
             parts.append("one of " + ", ".join(f"`{c}`" for c in self.choices))

@@ -127,7 +127,7 @@ def recovery_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: in
 
 def summarize(per_episode: dict, episode_length: int) -> dict:
     """The eval.json structure: episodes, mean, std, per_episode rows, and the full-length
-    and delivery counts the README reports."""
+    and delivery counts the docs' tables report."""
     per = {k: np.asarray(v, np.float64) for k, v in per_episode.items() if k in EVAL_METRICS}
     n = len(per["episode_length"])
     rows = [{k: float(per[k][i]) for k in EVAL_METRICS} for i in range(n)]

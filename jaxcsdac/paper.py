@@ -1,6 +1,6 @@
 """The paper's experiments (Section IV) in one command, on the same envs and test protocol:
 
-    python -m jaxcsdac.paper [out=runs/paper] [seeds=3] [parts=[cartpole,ant]] [readme=README.md]
+    python -m jaxcsdac.paper [out=runs/paper] [seeds=3] [parts=[cartpole,ant]] [readme=docs/PAGE.md]
 
 Cart-pole: CSDAC, the periodic (time-triggered) baseline, and the model-based disjoint design
 (LQR + Luo's event trigger + minimum-power allocation). Ant: CSDAC, the same trainer with the
@@ -9,7 +9,8 @@ vmapped grid (``jaxcsdac.train.grid``); every method is tested on the same ``epi
 steps, and on as many displaced episodes of the UUB recovery test (Definition 3; each
 method's ``recovery`` entry, from ``evaluate.recovery_summary``). Writes
 ``OUT/paper_results.json``, ``OUT/paper_results.md`` and figures under
-``OUT/figures``; with ``readme=README.md`` the table goes into its ``results:paper`` block.
+``OUT/figures``; with ``readme=docs/PAGE.md`` the table goes into that page's
+``results:BLOCK`` block.
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ class PaperConfig:
     ablations: bool = True
     parts: tuple[str, ...] = PARTS
     readme: str | None = None
-    block: str = "paper"  # the README block (``results:BLOCK``) and docs/ figure prefix
+    block: str = "paper"  # the page's block (``results:BLOCK``) and its figures' prefix
     resume: bool = False
     # Train-config overrides for every training (``train.num_envs=64``): e.g. a faster run.
     train: dict = dataclasses.field(default_factory=dict)

@@ -1,12 +1,12 @@
-"""Writes a run's results into the README between markers, so that the README's tables
-come from the command shown beside them, never typed by hand.
+"""Writes a run's results into a Markdown page (``docs/*.md``) between markers, so that the
+docs' tables come from the command shown beside them, never typed by hand.
 
-``python -m jaxcsdac.report README.md NAME SOURCE`` replaces the text between
+``python -m jaxcsdac.report PAGE.md NAME SOURCE`` replaces the text between
 ``<!-- BEGIN results:NAME -->`` and ``<!-- END results:NAME -->`` with SOURCE's table (a run
 folder's eval.json, a grid run folder's grid.csv, or a benchmark's Markdown file);
 ``python -m jaxcsdac.report compare OUT.png LABEL=RUN_DIR ...`` draws their learning curves
-side by side; ``python -m jaxcsdac.report table README.md NAME LABEL=RUN_DIR ...`` writes one
-row per run (single or grid) into block NAME; ``python -m jaxcsdac.report keys README.md``
+side by side; ``python -m jaxcsdac.report table PAGE.md NAME LABEL=RUN_DIR ...`` writes one
+row per run (single or grid) into block NAME; ``python -m jaxcsdac.report keys docs/config.md``
 writes the table of config keys.
 """
 
@@ -173,7 +173,7 @@ def run_row(run_dir: str) -> dict:
         rows = folder.read_point_rows()
         if len({weight_key(r) for r in rows}) != 1:
             raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
-                             "use `report README.md NAME RUN_DIR` for its table")
+                             "use `report PAGE.md NAME RUN_DIR` for its table")
         vals = {k: [r[k] for r in rows] for k in metrics}
         row = {k: (statistics.fmean(v), statistics.pstdev(v)) for k, v in vals.items()}
         row["last_violation"] = _latest([r.get("last_violation_step", "n/a") for r in rows])
@@ -309,8 +309,8 @@ def main(argv: list[str]) -> int:
             f.write(replace_block(text, "config-keys", config_keys_markdown()))
         return 0
     if len(argv) != 3:
-        print("usage: python -m jaxcsdac.report README.md NAME RUN_DIR | keys README.md | "
-              "compare OUT.png LABEL=RUN_DIR ... | table README.md NAME LABEL=RUN_DIR ...",
+        print("usage: python -m jaxcsdac.report PAGE.md NAME RUN_DIR | keys docs/config.md | "
+              "compare OUT.png LABEL=RUN_DIR ... | table PAGE.md NAME LABEL=RUN_DIR ...",
               file=sys.stderr)
         return 2
     readme, name, source = argv

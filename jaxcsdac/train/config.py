@@ -30,7 +30,7 @@ _BATCH = "num_envs * unroll_length"
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Every field's allowed values sit beside its default (``param``): ``check_fields``
-    enforces them and the README's table of keys shows them."""
+    enforces them and the table of keys in docs/config.md shows them."""
 
     env: str = param("cartpole", choices=ENV_NAMES)
     seed: int = param(0, ge=0)
