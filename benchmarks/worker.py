@@ -126,10 +126,12 @@ def env_program(env_name: str, batch: int, devices: int, steps: int, env_kw: dic
     import jax
 
     from jaxcsdac.envs import make_env
+    from jaxcsdac.train.run import resolve_config
 
     env = make_env(env_name, **env_kw)
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    states = jax.jit(jax.vmap(env.reset))(keys)
+    weights = resolve_config({"env": env_name}).weights  # the trainer's, as in training
+    states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, weights)
     actions = jax.jit(jax.vmap(env.random_action))(jax.random.split(jax.random.PRNGKey(1), batch))
 
     def run(s, a):

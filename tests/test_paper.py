@@ -13,6 +13,7 @@ TINY_TRAIN = {"num_envs": 16, "unroll_length": 16, "update_epochs": 2, "num_mini
               "hidden": [16, 16], "log_every": 2, "progress": False}
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_paper_cartpole_tiny(tmp_path):
     readme = tmp_path / "README.md"

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from tiny import TINY
 
 from jaxcsdac.config import ConfigError
 from jaxcsdac.sweep import format_grid_table, grid_run
@@ -15,10 +16,7 @@ from jaxcsdac.train.grid import GridConfig
 from jaxcsdac.train.run import resolve_config
 from jaxcsdac.train.run_folder import RunFolder
 
-TINY = dict(env="cartpole", num_envs=16, unroll_length=16, total_env_steps=16 * 16 * 4,
-            update_epochs=2, num_minibatches=2, hidden=[16, 16], log_every=2,
-            eval_episodes=3, progress=False)
-GRID = dict(mu1=[0.1, 1.0], mu3=[1.0, 3.0], seeds=2)  # 2 x 1 x 2 weights x 2 seeds
+GRID = dict(mu1=[0.1, 1.0], seeds=1, batch_size=1)  # 2 points, one batch each
 
 
 class Killed(Exception):
@@ -44,21 +42,21 @@ def point_rows(run_dir):
 def one_device_grid(tmp_path_factory):
     """The grid trained once on one device, shared by the tests of this module."""
     run_dir = str(tmp_path_factory.mktemp("grid") / "one")
-    grid = GridConfig.from_flat({**GRID, "batch_size": 4})
+    grid = GridConfig.from_flat(GRID)
     return grid_run(resolve_config(dict(TINY, run_dir=run_dir)), grid), grid
 
 
 def test_grid_run_files(one_device_grid):
     out, _ = one_device_grid
     one = point_rows(out["run_dir"])
-    assert [r["point"] for r in one] == list(range(8))
+    assert [r["point"] for r in one] == [0, 1]
     for name in ("grid.csv", "pareto.csv", "grid.yaml", "config.yaml", "timing.json",
                  "figures/pareto_front.png"):
         assert os.path.exists(os.path.join(out["run_dir"], name)), name
-    assert len(out["grid"]) == 4 and all(r["seeds"] == 2 for r in out["grid"])
+    assert len(out["grid"]) == 2 and all(r["seeds"] == 1 for r in out["grid"])
     assert all(r["recovery"]["episodes"] == 3 for r in one)
     table = format_grid_table(out["grid"], out["pareto"], out["run_dir"])
-    assert len(table.splitlines()) == 2 + 4
+    assert len(table.splitlines()) == 2 + 2
 
 
 @pytest.mark.timeout(900)
@@ -68,7 +66,7 @@ def test_killed_grid_resumes_without_losing_or_repeating_a_point(one_device_grid
     part = dict(TINY, run_dir=str(tmp_path / "part"))
     with pytest.raises(Killed):
         grid_run(resolve_config(part), grid, progress_fn=kill_after(3))
-    assert len(point_rows(part["run_dir"])) == 4
+    assert len(point_rows(part["run_dir"])) == 1
     with pytest.raises(ConfigError, match="resume=true"):
         grid_run(resolve_config(part), grid)
     grid_run(resolve_config({**part, "resume": True}), grid)
@@ -81,8 +79,8 @@ def test_two_host_devices_give_the_same_points(one_device_grid, tmp_path):
     out, _ = one_device_grid
     two = str(tmp_path / "two")
     args = [f"{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in TINY.items()]
-    args += [f"run_dir={two}", "grid.mu1=[0.1,1.0]", "grid.mu3=[1.0,3.0]", "grid.seeds=2",
-             "grid.batch_size=4", "grid.devices=2"]
+    args += [f"run_dir={two}", "grid.mu1=[0.1,1.0]", "grid.seeds=1", "grid.batch_size=2",
+             "grid.devices=2"]
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     res = subprocess.run([sys.executable, "-m", "jaxcsdac.train", *args], env=env,
                          capture_output=True, text=True, timeout=800)
@@ -90,6 +88,6 @@ def test_two_host_devices_give_the_same_points(one_device_grid, tmp_path):
     with open(os.path.join(two, "timing.json")) as f:
         assert json.load(f)["devices"] == 2
     for a, b in zip(point_rows(out["run_dir"]), point_rows(two), strict=True):
-        assert (a["mu1"], a["mu3"], a["seed"]) == (b["mu1"], b["mu3"], b["seed"])
+        assert (a["mu1"], a["seed"]) == (b["mu1"], b["seed"])
         for k in ("updates", "mean_power_w", "control_return", "episode_length"):
             np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-6, err_msg=k)

@@ -64,6 +64,7 @@ def test_adapter_leaves_truncation_to_brax(env):
     np.testing.assert_array_equal(state.info["truncation"], 1.0)
 
 
+@pytest.mark.slow
 def test_tiny_train_returns_finite_metrics(trained):
     make_policy, params, metrics = trained
     for k in ("training/critic_loss", "training/actor_loss", "training/alpha",
@@ -73,9 +74,11 @@ def test_tiny_train_returns_finite_metrics(trained):
     assert all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(params))
 
 
+@pytest.mark.slow
 def test_policy_gives_valid_icps_actions(env, trained):
     make_policy, params, _ = trained
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 16))
+    states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
+        jax.random.split(jax.random.PRNGKey(3), 16), W)
     step = jax.jit(jax.vmap(env.step))
     for deterministic in (True, False):
         policy = sac_policy(env, make_policy, params, deterministic)
@@ -95,6 +98,7 @@ def test_policy_gives_valid_icps_actions(env, trained):
         assert bool(jnp.isfinite(nxt.reward_base).all() & jnp.isfinite(nxt.reward_first).all())
 
 
+@pytest.mark.slow
 def test_evaluate_sac_gives_the_eval_json_structure(env, trained, tmp_path):
     make_policy, params, _ = trained
     summary = evaluate_sac(env, make_policy, params, W, episodes=3, run_dir=str(tmp_path))

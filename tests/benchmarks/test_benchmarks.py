@@ -30,6 +30,7 @@ def _run(tmp_path, *args) -> dict:
     return report, md
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_quick_cartpole_suite(tmp_path):
     report, md = _run(tmp_path, "envs=[cartpole]", "batches=[4]", "devices=[1]")

@@ -8,6 +8,7 @@ import pytest
 from benchmarks.grid_speedup import main
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_grid_speedup_tiny(tmp_path):
     argv = ["points=2", "iterations=1", "repeats=1", "devices=[1,2]", "num_envs=8",

@@ -79,7 +79,7 @@ def _max_errors(ant: Ant, reset, step, seed: int) -> tuple[float, float]:
         # measured max over seeds 0-4: qpos 6.7e-6, qvel 3.4e-4
         (50, 50, 5, 5e-5, 2e-3),
         # Brax's options, coarse (see the module docstring); measured 1.2e-1 / 2.3 (seed 1)
-        (1, 4, 3, 0.5, 10.0),
+        pytest.param(1, 4, 3, 0.5, 10.0, marks=pytest.mark.slow),
     ],
     ids=["converged_solver", "brax_options"],
 )
@@ -145,6 +145,7 @@ def test_reward_termination_constraint(ant, jitted):
         assert float(out.terminated) == 1.0
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_without_termination_the_healthy_reward_is_paid_only_while_healthy():
     """Brax's terminate_when_unhealthy=False (brax/envs/ant.py): never done, and the reward
@@ -167,15 +168,17 @@ def test_without_termination_the_healthy_reward_is_paid_only_while_healthy():
         assert float(out.terminated) == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_fused_env_vmapped_step_large_batches():
     """jit(vmap(step)) of the ICPS Ant env (plant + trigger + downlink + auto-reset) at the
     advertised batch sizes. A jaxlib 0.10 deadlock appeared at batch >= 334 in the CPU
     Cholesky of vmapped mjx.step; the timeout guards it (we pin jaxlib 0.9.2)."""
-    from jaxcsdac.envs import make_env
+    from jaxcsdac.envs import Weights, make_env
 
     env = make_env("ant")
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2048))
+    states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
+        jax.random.split(jax.random.PRNGKey(0), 2048), Weights.create(0.2, 100.0, 1.0))
     step = jax.jit(jax.vmap(env.step))
     for batch in (512, 2048):
         s = jax.tree_util.tree_map(lambda x, b=batch: x[:b], states)
@@ -195,6 +198,7 @@ def test_fused_env_vmapped_step_large_batches():
         assert float(jnp.std(out.reward_base)) > 0.0  # the members did differ
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 @pytest.mark.filterwarnings("ignore:Brax System:UserWarning")  # "... not actively maintained"
 @pytest.mark.filterwarnings("ignore:Accessing:DeprecationWarning")  # brax's mjx pipeline

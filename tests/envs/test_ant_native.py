@@ -41,7 +41,8 @@ def _trajectory(ant: Ant, seed: int):
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize(
     "iterations, ls_iterations, n_seeds, tol_q, tol_v, tol_r",
-    [(50, 50, 3, 5e-5, 2e-3, 5e-3), (1, 4, 2, 0.5, 10.0, 20.0)],
+    [pytest.param(50, 50, 3, 5e-5, 2e-3, 5e-3, marks=pytest.mark.slow),
+     (1, 4, 2, 0.5, 10.0, 20.0)],
     ids=["converged_solver", "brax_options"],
 )
 def test_native_matches_mjx(iterations, ls_iterations, n_seeds, tol_q, tol_v, tol_r):
@@ -114,6 +115,7 @@ def test_vmapped_batch_is_one_callback():
         np.testing.assert_array_equal(one.reward, batched.reward[i])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_native_physics_trains_from_the_config_key():
     from jaxcsdac.train import make_train

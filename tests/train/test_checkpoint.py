@@ -19,6 +19,7 @@ def assert_equal(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_ant_state_round_trip_with_empty_mjx_fields(tmp_path):
     tr = make_train({"env": "ant", **SMALL})

@@ -4,6 +4,7 @@ replaces, and the grid keys' one-line errors (the grid run folder: tests/test_sw
 import jax
 import numpy as np
 import pytest
+from tiny import TINY
 
 from jaxcsdac.cli import run_cli
 from jaxcsdac.config import ConfigError
@@ -22,9 +23,6 @@ from jaxcsdac.train.grid import (
 from jaxcsdac.train.loop import make_train
 from jaxcsdac.train.run import resolve_config
 
-TINY = dict(env="cartpole", num_envs=16, unroll_length=16, total_env_steps=16 * 16 * 4,
-            update_epochs=2, num_minibatches=2, hidden=[16, 16], log_every=2,
-            eval_episodes=3, progress=False)
 GRID = dict(mu1=[0.1, 1.0], mu3=[1.0, 3.0], seeds=2)  # 2 x 1 x 2 weights x 2 seeds
 
 
@@ -36,6 +34,7 @@ def test_grid_points_order_and_defaults():
         (0.1, 50.0, 1.0, 7), (0.1, 50.0, 1.0, 8), (0.1, 50.0, 3.0, 7)]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_grid_batch_equals_single_runs():
     cfg = resolve_config(TINY)

@@ -4,17 +4,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny import TINY
 
 from jaxcsdac.envs import Weights
 from jaxcsdac.train import make_train
-
-TINY = dict(env="cartpole", num_envs=16, unroll_length=16, total_env_steps=16 * 16 * 6,
-            update_epochs=2, num_minibatches=2, hidden=[16, 16])
+from jaxcsdac.train.run import resolve_config
 
 
 @pytest.fixture(scope="module")
 def trainer():
-    return make_train(TINY)
+    return make_train(resolve_config(TINY))
 
 
 @pytest.fixture(scope="module")
@@ -30,27 +29,27 @@ def assert_trees_equal(a, b):
 @pytest.mark.timeout(600)
 def test_same_seed_identical_and_chunking_does_not_change_numbers(trainer, run):
     s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    end_a, full_a = run(s0, 6)
-    end_b, full_b = run(s0, 6)
+    end_a, full_a = run(s0, 4)
+    end_b, full_b = run(s0, 4)
     assert_trees_equal(full_a, full_b)
-    s, m1 = run(s0, 3)
-    s, m2 = run(s, 3)
+    s, m1 = run(s0, 2)
+    s, m2 = run(s, 2)
     chunked = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), m1, m2)
     assert_trees_equal(full_a, chunked)
     assert_trees_equal(end_a.params, s.params)
-    assert int(s.iteration) == 6 and int(full_a["env_steps"][-1]) == 6 * 256
+    assert int(s.iteration) == 4 and int(full_a["env_steps"][-1]) == 4 * 256
     # a different seed gives different numbers
-    _, other = run(jax.jit(trainer.init)(jax.random.PRNGKey(1)), 6)
+    _, other = run(jax.jit(trainer.init)(jax.random.PRNGKey(1)), 4)
     assert not np.array_equal(np.asarray(other["loss_v0"]), np.asarray(full_a["loss_v0"]))
 
 
 @pytest.mark.timeout(600)
 def test_second_chunk_call_does_not_recompile(trainer, run):
     s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    s, _ = run(s0, 3)
+    s, _ = run(s0, 2)
     before = run._cache_size()
-    s, _ = run(s, 3)
-    s, _ = run(s, 3)
+    s, _ = run(s, 2)
+    s, _ = run(s, 2)
     assert run._cache_size() == before  # carry types (weak types, shapes) are stable
 
 

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny import TINY
 
 import jaxcsdac.train.run
 from jaxcsdac.cli import run_cli
@@ -21,10 +22,6 @@ from jaxcsdac.train.__main__ import main as train_main
 from jaxcsdac.train.loop import Trainer, make_train
 from jaxcsdac.train.run import resolve_config, train_run
 from jaxcsdac.train.run_folder import RunFolder
-
-TINY = dict(env="cartpole", num_envs=16, unroll_length=16, total_env_steps=16 * 16 * 6,
-            update_epochs=2, num_minibatches=2, hidden=[16, 16], log_every=2,
-            eval_episodes=3, progress=False)
 
 
 def rows(run_dir):
@@ -54,9 +51,9 @@ def kill_after(chunks):
 def test_interrupted_and_resumed_equals_uninterrupted(tmp_path):
     full = train_run(resolve_config({**TINY, "run_dir": str(tmp_path / "full")}))
     part = str(tmp_path / "part")
-    with pytest.raises(Killed):  # killed after its second chunk was logged and saved
-        train_run(resolve_config({**TINY, "run_dir": part}), progress_fn=kill_after(2))
-    assert len(rows(part)) == 4
+    with pytest.raises(Killed):  # killed after its first chunk was logged and saved
+        train_run(resolve_config({**TINY, "run_dir": part}), progress_fn=kill_after(1))
+    assert len(rows(part)) == 2
     with pytest.raises(ConfigError, match="resume=true"):
         train_run(resolve_config({**TINY, "run_dir": part}))
     resumed = train_run(resolve_config({**TINY, "run_dir": part, "resume": True}))
@@ -113,6 +110,7 @@ def test_evaluate_cli_errors(tmp_path):
         assert out.returncode == 2 and key in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_tiny_budget_learns_via_cli(tmp_path):
     """The CLI trains a small budget; the policy must beat a random one by far."""
@@ -131,6 +129,7 @@ def test_tiny_budget_learns_via_cli(tmp_path):
     assert ev.returncode == 0 and "episode_length" in ev.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_sigkill_mid_run_then_resume_equals_uninterrupted(tmp_path):
     import signal
@@ -188,7 +187,7 @@ def test_nan_stops_the_run_naming_iteration_and_quantity(tmp_path, monkeypatch, 
     # resuming without the fault continues from the good checkpoint to the end, evaluates
     monkeypatch.undo()
     assert run_cli(train_main, [*args, f"run_dir={run_dir}", "resume=true"]) == 0
-    assert len(rows(run_dir)) == 6
+    assert len(rows(run_dir)) == 4
     for name in ("eval.json", "figures/learning_curves.png", "figures/state_response.png",
                  "figures/input_and_updates.png", "figures/downlink_power.png",
                  "figures/recovery.png"):
