@@ -345,30 +345,15 @@ FIGURES = ("cartpole_methods.png", "ant_methods.png", "ant_learning_curves.png")
 
 
 def figures(results: dict, out: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     figs = os.path.join(out, "figures")
     os.makedirs(figs, exist_ok=True)
     for part, keys in (("cartpole", ("updates", "mean_power_w", "mean_bs_power_w")),
                        ("ant", ("violations", "control_return", "episode_length"))):
-        if part not in results:
-            continue
-        res = results[part]
-        names = [n for n in LABELS if n in res]
-        fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4))
-        for ax, k in zip(axes, keys, strict=True):
-            ax.bar(range(len(names)), [res[n][k]["mean"] for n in names],
-                   yerr=[res[n][k]["std"] for n in names], capsize=3, color="tab:blue")
-            ax.set_xticks(range(len(names)), [LABELS[n] for n in names], rotation=20,
-                          ha="right", fontsize=8)
-            ax.set_title(k, fontsize=9)
-            ax.grid(axis="y", alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(os.path.join(figs, f"{part}_methods.png"), dpi=110)
-        plt.close(fig)
+        if part in results:
+            res = results[part]
+            names = [n for n in LABELS if n in res]
+            plots.method_bars({LABELS[n]: res[n] for n in names}, keys,
+                              os.path.join(figs, f"{part}_methods.png"))
     if "ant" in results:
         curves = {}
         for label, name in (("CSDAC", "ant-csdac"), ("lambda = 0", "ant-lambda0")):

@@ -146,3 +146,19 @@ def pareto_front(grid_rows: list[dict], front: list[dict], path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def method_bars(methods: dict[str, dict], keys, path: str) -> None:
+    """One panel per metric in ``keys``, one bar (mean, std as error bar) per method;
+    methods: {label: {metric: {"mean", "std"}}}."""
+    labels = list(methods)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4))
+    for ax, k in zip(np.atleast_1d(axes), keys, strict=True):
+        ax.bar(range(len(labels)), [methods[n][k]["mean"] for n in labels],
+               yerr=[methods[n][k]["std"] for n in labels], capsize=3, color="tab:blue")
+        ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)
+        ax.set_title(k, fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -43,9 +43,15 @@ from jaxcsdac.config import ConfigError, check_fields, check_positive_int, field
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights, make_env
 from jaxcsdac.envs.brax_adapter import BraxICPSEnv, decode_action
 from jaxcsdac.envs.icps import ICPSState
+from jaxcsdac.envs.mjx_import import quiet_mjx_import
 from jaxcsdac.evaluate import format_table, run_episodes, summarize
 from jaxcsdac.train.run import resolve_config
 from jaxcsdac.train.run_folder import RunFolder
+
+with quiet_mjx_import():  # brax imports mujoco.mjx
+    from brax.io import model as brax_model
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as sac_train
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,9 +136,6 @@ def train_sac(env: str | ICPSEnv | BraxICPSEnv, weights: Weights, cfg: SACConfig
     (env steps per second of the last training epoch) and ``training/walltime``, plus
     ``sac/wall_s`` (the whole call, compilation included) and ``sac/env_steps_per_s``
     (num_timesteps / sac/wall_s)."""
-    from brax.training.agents.sac import networks as sac_networks
-    from brax.training.agents.sac import train as sac_train
-
     cfg = SACConfig() if cfg is None else cfg
     benv = make_brax_env(env, weights, cfg)
     episode_length = cfg.episode_length or benv.icps.episode_length
@@ -233,9 +236,7 @@ def main(argv: list[str]) -> int:
         with open(os.path.join(run_dir, "train_metrics.json"), "w") as f:
             json.dump({"config": dataclasses.asdict(cfg), "env": name, "metrics": metrics},
                       f, indent=1)
-        from brax.io import model
-
-        model.save_params(os.path.join(run_dir, "sac_params"), params)
+        brax_model.save_params(os.path.join(run_dir, "sac_params"), params)
     print(f"SAC: {cfg.num_timesteps} env steps in {metrics['sac/wall_s']:.0f} s "
           f"({metrics['sac/env_steps_per_s']:.0f} steps/s overall, "
           f"{metrics.get('training/sps', math.nan):.0f} in the last epoch)")
