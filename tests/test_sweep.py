@@ -16,7 +16,7 @@ from jaxcsdac.train.grid import GridConfig
 from jaxcsdac.train.run import resolve_config
 from jaxcsdac.train.run_folder import RunFolder
 
-GRID = dict(mu1=[0.1, 1.0], seeds=1, batch_size=1)  # 2 points, one batch each
+GRID = dict(mu1=[0.1, 1.0], seeds=2, batch_size=2)  # 4 points in 2 batches
 
 
 class Killed(Exception):
@@ -49,11 +49,11 @@ def one_device_grid(tmp_path_factory):
 def test_grid_run_files(one_device_grid):
     out, _ = one_device_grid
     one = point_rows(out["run_dir"])
-    assert [r["point"] for r in one] == [0, 1]
+    assert [r["point"] for r in one] == [0, 1, 2, 3]
     for name in ("grid.csv", "pareto.csv", "grid.yaml", "config.yaml", "timing.json",
                  "figures/pareto_front.png"):
         assert os.path.exists(os.path.join(out["run_dir"], name)), name
-    assert len(out["grid"]) == 2 and all(r["seeds"] == 1 for r in out["grid"])
+    assert len(out["grid"]) == 2 and all(r["seeds"] == 2 for r in out["grid"])
     assert all(r["recovery"]["episodes"] == 3 for r in one)
     table = format_grid_table(out["grid"], out["pareto"], out["run_dir"])
     assert len(table.splitlines()) == 2 + 2
@@ -66,7 +66,7 @@ def test_killed_grid_resumes_without_losing_or_repeating_a_point(one_device_grid
     part = dict(TINY, run_dir=str(tmp_path / "part"))
     with pytest.raises(Killed):
         grid_run(resolve_config(part), grid, progress_fn=kill_after(3))
-    assert len(point_rows(part["run_dir"])) == 1
+    assert len(point_rows(part["run_dir"])) == 2
     with pytest.raises(ConfigError, match="resume=true"):
         grid_run(resolve_config(part), grid)
     grid_run(resolve_config({**part, "resume": True}), grid)
@@ -79,7 +79,7 @@ def test_two_host_devices_give_the_same_points(one_device_grid, tmp_path):
     out, _ = one_device_grid
     two = str(tmp_path / "two")
     args = [f"{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in TINY.items()]
-    args += [f"run_dir={two}", "grid.mu1=[0.1,1.0]", "grid.seeds=1", "grid.batch_size=2",
+    args += [f"run_dir={two}", "grid.mu1=[0.1,1.0]", "grid.seeds=2", "grid.batch_size=2",
              "grid.devices=2"]
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     res = subprocess.run([sys.executable, "-m", "jaxcsdac.train", *args], env=env,

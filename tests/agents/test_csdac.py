@@ -21,7 +21,7 @@ def decisions(agent, params, n=512, seed=0):
     k = jax.random.split(jax.random.PRNGKey(seed), 3)
     o0 = jax.random.normal(k[0], (n, 6))
     o1 = jax.random.normal(k[1], (n, 20))
-    act = jax.vmap(agent.act, in_axes=(None, 0, 0, 0))
+    act = jax.jit(jax.vmap(agent.act, in_axes=(None, 0, 0, 0)))
     return o0, o1, act(params, o0, o1, jax.random.split(k[2], n))
 
 
@@ -61,14 +61,12 @@ def test_control_policy_gets_no_ppo_gradient_without_updates():
     """pi_L0's surrogate is masked at beta = 0; with lambda = 0 nothing else reaches it."""
     agent = CSDACAgent(SIZES, AgentConfig(hidden=(16,), lyapunov=False))
     params = agent.init(jax.random.PRNGKey(0))
-    mb = make_batch(agent, params, beta_value=0)
-    g = jax.grad(lambda p: agent.loss(p, jnp.float32(0.0), mb, jax.random.PRNGKey(1))[0])(
-        params)
+    grad = jax.jit(jax.grad(lambda p, mb: agent.loss(p, jnp.float32(0.0), mb,
+                                                     jax.random.PRNGKey(1))[0]))
+    g = grad(params, make_batch(agent, params, beta_value=0))
     flat = jax.tree.leaves(g["pi_l0"])
     assert all(float(jnp.abs(x).max()) == 0.0 for x in flat)
-    mb1 = make_batch(agent, params, beta_value=1)
-    g1 = jax.grad(lambda p: agent.loss(p, jnp.float32(0.0), mb1, jax.random.PRNGKey(1))[0])(
-        params)
+    g1 = grad(params, make_batch(agent, params, beta_value=1))
     assert any(float(jnp.abs(x).max()) > 0.0 for x in jax.tree.leaves(g1["pi_l0"]))
 
 
@@ -86,6 +84,7 @@ def _check_stability_term_reach(agent):
     mb = make_batch(agent, params)
     key = jax.random.PRNGKey(1)
 
+    @jax.jit
     def stab_only(p):
         _, diag = agent.loss(p, jnp.float32(1.0), mb, key)
         return diag["delta"]
@@ -93,8 +92,9 @@ def _check_stability_term_reach(agent):
     def total(p, lam):
         return agent.loss(p, lam, mb, key)[0]
 
-    g_big = jax.grad(total)(params, jnp.float32(10.0))
-    g_small = jax.grad(total)(params, jnp.float32(1e-3))
+    grad = jax.jit(jax.grad(total))
+    g_big = grad(params, jnp.float32(10.0))
+    g_small = grad(params, jnp.float32(1e-3))
     for name in ("pi_h0", "pi_l0"):
         diff = jax.tree.map(lambda a, b: jnp.abs(a - b).max(), g_big[name], g_small[name])
         assert max(float(x) for x in jax.tree.leaves(diff)) > 0.0, name
@@ -109,7 +109,7 @@ def test_unassigned_subcarriers_do_not_count_in_power_log_prob(agent):
     o0 = jnp.zeros(6)
     o1 = jnp.zeros(20)
     keys = jax.random.split(jax.random.PRNGKey(3), 256)
-    dec = jax.vmap(agent.act, in_axes=(None, None, None, 0))(params, o0, o1, keys)
+    dec = jax.jit(jax.vmap(agent.act, in_axes=(None, None, None, 0)))(params, o0, o1, keys)
     none = (dec.assign == SIZES.num_users).all(-1)
     assert bool(jnp.all(jnp.where(none, dec.logp_l1 == 0.0, True)))
 
@@ -121,13 +121,14 @@ def test_cost_critic_form_has_no_delta_term_and_fits_its_target(agent):
     params = agent.init(jax.random.PRNGKey(0))
     mb = make_batch(agent, params).replace(target_c=jnp.full(64, 0.7))
     key = jax.random.PRNGKey(1)
-    g_big = jax.grad(lambda p: agent.loss(p, jnp.float32(10.0), mb, key)[0])(params)
-    g_small = jax.grad(lambda p: agent.loss(p, jnp.float32(0.0), mb, key)[0])(params)
+    grad = jax.jit(jax.grad(lambda p, lam: agent.loss(p, lam, mb, key)[0]))
+    g_big = grad(params, jnp.float32(10.0))
+    g_small = grad(params, jnp.float32(0.0))
     for a, b in zip(jax.tree.leaves(g_big), jax.tree.leaves(g_small), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     vc = agent.cost_value(params, mb.obs0)
     assert vc.shape == (64,) and float(vc.min()) >= 0.0
-    _, diag = agent.loss(params, jnp.float32(1.0), mb, key)
+    _, diag = jax.jit(agent.loss)(params, jnp.float32(1.0), mb, key)
     want = 0.5 * float(((vc - 0.7) ** 2).mean())
     assert float(diag["loss_gamma_c"]) == pytest.approx(want, rel=1e-5)
     assert float(diag["delta"]) == 0.0

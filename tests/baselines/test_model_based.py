@@ -142,6 +142,7 @@ def test_last_sent_state_is_the_last_delivered_one(env):
     np.testing.assert_array_equal(s2.x_sent, s0.env.plant_obs)
 
 
+@pytest.mark.slow
 def test_fewer_updates_as_sigma_grows(env):
     updates = {}
     for sigma in (0.05, 0.2, 0.5):

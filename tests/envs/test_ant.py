@@ -77,7 +77,7 @@ def _max_errors(ant: Ant, reset, step, seed: int) -> tuple[float, float]:
     "iterations, ls_iterations, n_seeds, tol_q, tol_v",
     [
         # measured max over seeds 0-4: qpos 6.7e-6, qvel 3.4e-4
-        (50, 50, 5, 5e-5, 2e-3),
+        pytest.param(50, 50, 5, 5e-5, 2e-3, marks=pytest.mark.slow),
         # Brax's options, coarse (see the module docstring); measured 1.2e-1 / 2.3 (seed 1)
         pytest.param(1, 4, 3, 0.5, 10.0, marks=pytest.mark.slow),
     ],

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from tiny import TINY
 
-from jaxcsdac.envs import Weights
 from jaxcsdac.train import make_train
+from jaxcsdac.train.grid import GridPoint, GridPrograms, grid_mesh, point_inputs
 from jaxcsdac.train.run import resolve_config
 
 
@@ -55,13 +55,10 @@ def test_second_chunk_call_does_not_recompile(trainer, run):
 
 @pytest.mark.timeout(600)
 def test_vmap_over_seeds_and_weights(trainer):
-    keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    hp = Weights.create(jnp.array([0.0, 1.0]), jnp.array([100.0, 100.0]), jnp.ones(2))
-
-    def short(key, hparams):
-        return trainer.run(trainer.init(key, hparams), 2)[1]
-
-    m = jax.jit(jax.vmap(short))(keys, hp)
+    """Two (seed, mu1) points as one vmapped program: the grid's (on one device)."""
+    points = [GridPoint(0.0, 100.0, 1.0, 0), GridPoint(1.0, 100.0, 1.0, 1)]
+    programs = GridPrograms(trainer, grid_mesh(1))
+    _, m = programs.run(2)(programs.init(*point_inputs(points, programs.mesh)))
     assert m["loss_v0"].shape == (2, 2)
     assert bool(jnp.isfinite(m["loss_v0"]).all())
     assert not np.array_equal(np.asarray(m["base_return"][0]), np.asarray(m["base_return"][1]))

@@ -1,7 +1,6 @@
 """Run management: resume equals uninterrupted, the CLI's error contract, the divergence
 guard, and a tiny training that must learn (well above a random policy)."""
 
-import dataclasses
 import json
 import os
 import subprocess
@@ -13,13 +12,12 @@ import numpy as np
 import pytest
 from tiny import TINY
 
-import jaxcsdac.train.run
+import jaxcsdac.train.host_loop
 from jaxcsdac.cli import run_cli
 from jaxcsdac.config import ConfigError
 from jaxcsdac.envs import make_env
 from jaxcsdac.evaluate import run_episodes
 from jaxcsdac.train.__main__ import main as train_main
-from jaxcsdac.train.loop import Trainer, make_train
 from jaxcsdac.train.run import resolve_config, train_run
 from jaxcsdac.train.run_folder import RunFolder
 
@@ -158,29 +156,31 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(tmp_path):
     assert rows(part) == rows(tmp_path / "full")
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class NaNAt(Trainer):
-    """A test-only trainer whose loss becomes NaN at one iteration (fault injection)."""
-
-    nan_at: int = -1
-
-    def iteration(self, ts):
-        new, metrics = super().iteration(ts)
-        bad = ts.iteration == self.nan_at
-        return new, {**metrics, "loss_v0": jnp.where(bad, jnp.nan, metrics["loss_v0"])}
+def poison_after_first_chunk(run, ts, done, total, chunk):
+    """``host_loop.run_chunks`` whose state turns NaN after the first chunk (test-only fault
+    injection): the compiled program is the run's own, the NaN reaches it as data."""
+    first = True
+    while done < total:
+        n = min(chunk, total - done)
+        ts, metrics = run(n)(ts)
+        jax.block_until_ready(metrics)
+        done += n
+        yield ts, metrics, n, 1.0
+        if first:
+            ts = ts.replace(params=jax.tree.map(lambda x: x * jnp.nan, ts.params))
+            first = False
 
 
 @pytest.mark.timeout(600)
 def test_nan_stops_the_run_naming_iteration_and_quantity(tmp_path, monkeypatch, capsys):
     run_dir = tmp_path / "nan"
     args = [f"{k}={v}" for k, v in TINY.items() if k != "hidden"] + ["hidden=[16,16]"]
-    monkeypatch.setattr(jaxcsdac.train.run, "make_train",
-                        lambda cfg: NaNAt(**vars(make_train(cfg)), nan_at=3))
+    monkeypatch.setattr(jaxcsdac.train.host_loop, "run_chunks", poison_after_first_chunk)
     assert run_cli(train_main, [*args, f"run_dir={run_dir}"]) == 1
     err = [line for line in capsys.readouterr().err.strip().splitlines()
            if line.startswith("error")]
-    assert err == ["error: training diverged: loss_v0 is not finite at iteration 4; the last "
-                   "good checkpoint is kept"]
+    assert len(err) == 1 and err[0].startswith("error: training diverged: "), err
+    assert "not finite at iteration 3; the last good checkpoint is kept" in err[0]
     steps = sorted(int(n) for n in os.listdir(run_dir / "checkpoints") if n.isdigit())
     assert steps == [2]  # the last good checkpoint; the diverged chunk was not saved
     assert len(rows(run_dir)) == 2
