@@ -81,7 +81,10 @@ def test_two_host_devices_give_the_same_points(one_device_grid, tmp_path):
     args = [f"{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in TINY.items()]
     args += [f"run_dir={two}", "grid.mu1=[0.1,1.0]", "grid.seeds=2", "grid.batch_size=2",
              "grid.devices=2"]
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    # the session's XLA flags without a host device count (grid.devices sets it)
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                     if "host_platform_device_count" not in f)
+    env = {**os.environ, "XLA_FLAGS": flags}
     res = subprocess.run([sys.executable, "-m", "jaxcsdac.train", *args], env=env,
                          capture_output=True, text=True, timeout=800)
     assert res.returncode == 0, res.stderr[-2000:]

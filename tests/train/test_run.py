@@ -16,6 +16,7 @@ import jaxcsdac.train.host_loop
 from jaxcsdac.cli import run_cli
 from jaxcsdac.config import ConfigError
 from jaxcsdac.envs import make_env
+from jaxcsdac.evaluate import main as evaluate_main
 from jaxcsdac.evaluate import run_episodes
 from jaxcsdac.train.__main__ import main as train_main
 from jaxcsdac.train.run import resolve_config, train_run
@@ -77,6 +78,12 @@ def cli(*args, module="jaxcsdac.train", timeout=120):
                           text=True, timeout=timeout, env={**os.environ, "JAX_PLATFORMS": "cpu"})
 
 
+def in_process(main, argv, capsys):
+    """A CLI run in this process (its errors come before anything compiles): (code, stderr)."""
+    code = run_cli(main, argv)
+    return code, capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "args, needle",
     [(["env=pendulum"], "env"), (["foo=1"], "foo"), (["mu1=-0.1"], "mu1"),
@@ -84,28 +91,26 @@ def cli(*args, module="jaxcsdac.train", timeout=120):
                                     "num_minibatches"),
      (["mu2=abc"], "mu2"), (["num_envs"], "key=value"), (["mu1=[1,2"], "mu1")],
 )
-def test_cli_bad_override_is_one_line(args, needle):
-    out = cli(*args)
-    assert out.returncode == 2
-    err = out.stderr.strip().splitlines()
-    assert len(err) == 1 and needle in err[0] and "Traceback" not in out.stderr
+def test_cli_bad_override_is_one_line(args, needle, capsys):
+    code, err = in_process(train_main, args, capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and needle in lines[0], err
 
 
-def test_cli_unwritable_run_dir(tmp_path):
+def test_cli_unwritable_run_dir(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    out = cli("env=cartpole", f"run_dir={blocker}/sub")
-    assert out.returncode == 2 and "run_dir" in out.stderr and "Traceback" not in out.stderr
+    code, err = in_process(train_main, ["env=cartpole", f"run_dir={blocker}/sub"], capsys)
+    assert code == 2 and "run_dir" in err and len(err.strip().splitlines()) == 1
 
 
-def test_evaluate_cli_errors(tmp_path):
-    out = cli(f"run_dir={tmp_path}", module="jaxcsdac.evaluate")
-    assert out.returncode == 2 and "config.yaml" in out.stderr
-    assert len(out.stderr.strip().splitlines()) == 1
+def test_evaluate_cli_errors(tmp_path, capsys):
+    code, err = in_process(evaluate_main, [f"run_dir={tmp_path}"], capsys)
+    assert code == 2 and "config.yaml" in err and len(err.strip().splitlines()) == 1
     for bad, key in (("episodes=0", "episodes"), ("seed=abc", "seed"),
                      ("deterministic=3", "deterministic")):
-        out = cli(f"run_dir={tmp_path}", bad, module="jaxcsdac.evaluate")
-        assert out.returncode == 2 and key in out.stderr and "Traceback" not in out.stderr
+        code, err = in_process(evaluate_main, [f"run_dir={tmp_path}", bad], capsys)
+        assert code == 2 and key in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.slow
