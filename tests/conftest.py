@@ -10,12 +10,19 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="jaxcsdac-xla-"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-# LLVM's optimizations off: the tests' programs compile in about half the time and compute
-# the same operations (XLA's own graph passes, fusion included, still run); every test
-# compares programs built under the same flags, which the CLI tests' subprocesses inherit.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_backend_optimization_level=0").strip()
 # XLA:CPU logs an error-level line on every cache load about tuning flags of the host it
 # compiled on (the same host): not a problem, and not something a test reads.
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+
+def pytest_configure(config):
+    """The default tier compiles many small programs and runs each briefly: there LLVM's
+    optimizations are turned off (about half the compile time; the same operations, XLA's
+    own graph passes and fusion still run; every test compares programs built under the
+    same flags, which the CLI tests' subprocesses inherit). The slow tier (``-m slow``)
+    trains for longer and keeps XLA's default. Runs before any test module imports JAX."""
+    if "slow" in (config.option.markexpr or "").replace("not slow", ""):
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
