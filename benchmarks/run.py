@@ -323,15 +323,12 @@ def readme_block(md: str) -> str:
     return text
 
 
-def write_readme(readme: str, md_path: str) -> None:
-    from jaxcsdac.report import replace_block
+def write_readme(page: str, md_path: str) -> None:
+    from jaxcsdac.report import write_block
 
     with open(md_path) as f:
         md = f.read()
-    with open(readme) as f:
-        text = f.read()
-    with open(readme, "w") as f:
-        f.write(replace_block(text, "throughput", readme_block(md)))
+    write_block(page, "throughput", readme_block(md))
 
 
 def main(argv: list[str]) -> int:

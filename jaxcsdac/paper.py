@@ -40,7 +40,7 @@ from jaxcsdac.evaluate import (
     run_recovery,
     summarize,
 )
-from jaxcsdac.report import figure_home, replace_block
+from jaxcsdac.report import figure_home, write_block
 from jaxcsdac.sweep import grid_run
 from jaxcsdac.train.grid import GridConfig, load_grid_point, point_metrics
 from jaxcsdac.train.run import resolve_config
@@ -391,11 +391,7 @@ def run_paper(cfg: PaperConfig) -> dict:
         f.write(md + "\n")
     figures(results, cfg.out)
     if cfg.readme:
-
-        with open(cfg.readme) as f:
-            text = f.read()
-        with open(cfg.readme, "w") as f:
-            f.write(replace_block(text, cfg.block, md))
+        write_block(cfg.readme, cfg.block, md)
         docs, _ = figure_home(cfg.readme)
         for name in FIGURES:  # the figures the page shows, as docs/BLOCK_NAME.png
             src = os.path.join(cfg.out, "figures", name)

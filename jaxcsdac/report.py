@@ -284,6 +284,14 @@ def replace_block(text: str, name: str, body: str) -> str:
     return f"{head}{begin}\n{body}\n{end}{tail}"
 
 
+def write_block(page: str, name: str, body: str) -> None:
+    """Replaces block ``results:NAME`` of the Markdown file ``page`` with ``body``."""
+    with open(page) as f:
+        text = f.read()
+    with open(page, "w") as f:
+        f.write(replace_block(text, name, body))
+
+
 def main(argv: list[str]) -> int:
     if argv and argv[0] == "compare" and len(argv) >= 3:
         runs = labelled_runs(argv[2:])
@@ -294,37 +302,25 @@ def main(argv: list[str]) -> int:
         compare_curves(curves, argv[1])
         return 0
     if argv and argv[0] == "table" and len(argv) >= 4:
-        readme, name = argv[1], argv[2]
-        runs = labelled_runs(argv[3:])
-        body = runs_table_markdown(runs)
-        with open(readme) as f:
-            text = f.read()
-        with open(readme, "w") as f:
-            f.write(replace_block(text, name, body))
+        write_block(argv[1], argv[2], runs_table_markdown(labelled_runs(argv[3:])))
         return 0
     if argv and argv[0] == "keys" and len(argv) == 2:
-        with open(argv[1]) as f:
-            text = f.read()
-        with open(argv[1], "w") as f:
-            f.write(replace_block(text, "config-keys", config_keys_markdown()))
+        write_block(argv[1], "config-keys", config_keys_markdown())
         return 0
     if len(argv) != 3:
         print("usage: python -m jaxcsdac.report PAGE.md NAME RUN_DIR | keys docs/config.md | "
               "compare OUT.png LABEL=RUN_DIR ... | table PAGE.md NAME LABEL=RUN_DIR ...",
               file=sys.stderr)
         return 2
-    readme, name, source = argv
+    page, name, source = argv
     if source.endswith(".md"):  # a table a benchmark wrote
         with open(source) as f:
             body = f.read().strip()
     elif os.path.exists(RunFolder(source).grid_csv):
-        body = grid_markdown(source, readme)
+        body = grid_markdown(source, page)
     else:
         body = results_markdown(source)
-    with open(readme) as f:
-        text = f.read()
-    with open(readme, "w") as f:
-        f.write(replace_block(text, name, body))
+    write_block(page, name, body)
     return 0
 
 

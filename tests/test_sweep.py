@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 import pytest
-from tiny import TINY
+from support import TINY, Killed, kill_after
 
 from jaxcsdac.config import ConfigError
 from jaxcsdac.sweep import format_grid_table, grid_run
@@ -17,21 +17,6 @@ from jaxcsdac.train.run import resolve_config
 from jaxcsdac.train.run_folder import RunFolder
 
 GRID = dict(mu1=[0.1, 1.0], seeds=2, batch_size=2)  # 4 points in 2 batches
-
-
-class Killed(Exception):
-    pass
-
-
-def kill_after(chunks):
-    calls = []
-
-    def progress(_):
-        calls.append(1)
-        if len(calls) >= chunks:
-            raise Killed
-
-    return progress
 
 
 def point_rows(run_dir):

@@ -4,7 +4,7 @@ replaces, and the grid keys' one-line errors (the grid run folder: tests/test_sw
 import jax
 import numpy as np
 import pytest
-from tiny import TINY
+from support import TINY
 
 from jaxcsdac.cli import run_cli
 from jaxcsdac.config import ConfigError

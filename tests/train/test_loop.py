@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tiny import TINY
+from support import TINY
 
 from jaxcsdac.train import make_train
 from jaxcsdac.train.grid import GridPoint, GridPrograms, grid_mesh, point_inputs

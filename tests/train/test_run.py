@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tiny import TINY
+from support import TINY, Killed, kill_after
 
 import jaxcsdac.train.host_loop
 from jaxcsdac.cli import run_cli
@@ -29,21 +29,6 @@ def rows(run_dir):
     for r in out:
         r.pop("sps"), r.pop("wall_s")
     return out
-
-
-class Killed(Exception):
-    pass
-
-
-def kill_after(chunks):
-    calls = []
-
-    def progress(_):
-        calls.append(1)
-        if len(calls) >= chunks:
-            raise Killed
-
-    return progress
 
 
 @pytest.mark.timeout(900)

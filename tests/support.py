@@ -1,0 +1,24 @@
+"""What several test modules share: the tiny training config (one trainer program,
+compiled once per session: tests/conftest.py keeps XLA's cache; 4 iterations of 16 envs x
+16 steps), and a kill in the middle of a run."""
+
+TINY = dict(env="cartpole", num_envs=16, unroll_length=16, total_env_steps=16 * 16 * 4,
+            update_epochs=2, num_minibatches=2, hidden=[16, 16], log_every=2,
+            eval_episodes=3, progress=False)
+
+
+class Killed(Exception):
+    """Raised by ``kill_after``'s progress function, as a kill would stop a run."""
+
+
+def kill_after(chunks: int):
+    """A ``progress_fn`` that stops the run after ``chunks`` chunks (each is logged and
+    checkpointed before progress is reported)."""
+    calls = []
+
+    def progress(_):
+        calls.append(1)
+        if len(calls) >= chunks:
+            raise Killed
+
+    return progress
