@@ -59,7 +59,7 @@ def measure(env: str, points: int, iterations: int, sequential: bool, repeats: i
     grid = GridConfig(mu1=tuple(mu1))
     pts = grid_points(cfg, grid)
     mesh = grid_mesh(0)
-    programs = GridPrograms(trainer, mesh, eval_episodes=1)
+    programs = GridPrograms(trainer, mesh)
     from jaxcsdac.train.grid import point_inputs
 
     keys, weights = point_inputs(pts, mesh)
