@@ -23,6 +23,16 @@ from jaxcsdac.train.config import TrainConfig
 # Keys that steer a run but do not change its numbers (free to differ on resume).
 RUN_KEYS = ("run_dir", "resume", "progress", "eval_episodes", "checkpoint_every",
             "keep_checkpoints")
+# Keys older run folders may hold, with the value that means "off": dropped on reading.
+RETIRED_KEYS = {"inject_nan_at": -1}
+
+
+def _without_retired(flat: dict, where: str) -> dict:
+    for k, off in RETIRED_KEYS.items():
+        if k in flat and flat[k] != off:
+            raise ConfigError(f"{where}: key {k!r} is no longer supported (set to "
+                              f"{flat[k]!r} there)")
+    return {k: v for k, v in flat.items() if k not in RETIRED_KEYS}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,7 +156,7 @@ class RunFolder:
         if cfg.resume:
             if not os.path.exists(self.config):
                 raise ConfigError(f"resume: {self.path!r} holds no config.yaml to resume from")
-            before = self.read_yaml(self.config)
+            before = _without_retired(self.read_yaml(self.config), self.config)
             now = cfg.to_flat()
             diff = sorted(k for k in set(before) | set(now)
                           if k not in RUN_KEYS and before.get(k) != now.get(k))
@@ -172,6 +182,7 @@ class RunFolder:
                               f"({e.__class__.__name__})") from None
         if not isinstance(flat, dict):
             raise ConfigError(f"run_dir: {self.config} does not hold a config mapping")
+        flat = _without_retired(flat, self.config)
         return TrainConfig.from_flat({k: v for k, v in flat.items() if k != "resume"})
 
 

@@ -188,3 +188,17 @@ def test_nan_stops_the_run_naming_iteration_and_quantity(tmp_path, monkeypatch, 
     assert set(ev["mean"]) >= {"episode_length", "updates", "delivered_updates", "violations",
                                "mean_power_w", "control_return", "network_return",
                                "qos_ratio"}
+
+
+def test_a_run_folder_from_before_the_fault_key_was_retired_still_loads(tmp_path):
+    """Older config.yaml files hold ``inject_nan_at: -1`` (off): read and resumed as before;
+    any other value names the key."""
+    folder = RunFolder(str(tmp_path / "old"))
+    os.makedirs(folder.path)
+    cfg = resolve_config({**TINY, "run_dir": folder.path})
+    folder.write_yaml(folder.config, {**cfg.to_flat(), "inject_nan_at": -1})
+    assert folder.load_config() == cfg
+    folder.prepare(resolve_config({**TINY, "run_dir": folder.path, "resume": True}))
+    folder.write_yaml(folder.config, {**cfg.to_flat(), "inject_nan_at": 3})
+    with pytest.raises(ConfigError, match="inject_nan_at"):
+        folder.load_config()
