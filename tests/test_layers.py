@@ -130,3 +130,28 @@ def test_the_check_catches_a_cycle_and_reads_function_level_imports():
     assert imports_of("from . import ofdma", "jaxcsdac.envs", True) >= {"jaxcsdac.envs.ofdma"}
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}}
     assert cycles(graph) == [["a", "b", "c", "a"]]
+
+
+# The lazy imports kept on purpose (each file says why beside it): the Ant plant (MuJoCo and
+# MJX) off the cart-pole path, Brax's SAC off every other path, Brax's MJCF loader.
+LAZY = {("jaxcsdac/envs/__init__.py", "jaxcsdac.envs.ant"),
+        ("jaxcsdac/baselines/__init__.py", "jaxcsdac.baselines"),
+        ("jaxcsdac/paper.py", "jaxcsdac.baselines.sac"),
+        ("jaxcsdac/envs/ant.py", "brax.io")}
+
+
+def function_level_imports() -> set[tuple[str, str]]:
+    out = set()
+    for f in sorted((ROOT / "jaxcsdac").rglob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                for inner in ast.walk(node):
+                    if isinstance(inner, ast.ImportFrom):
+                        out.add((str(f.relative_to(ROOT)), inner.module or ""))
+                    elif isinstance(inner, ast.Import):
+                        out |= {(str(f.relative_to(ROOT)), a.name) for a in inner.names}
+    return out
+
+
+def test_imports_sit_at_module_level_but_the_documented_lazy_ones():
+    assert function_level_imports() == LAZY
