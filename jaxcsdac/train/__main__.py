@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import time
 
 from jaxcsdac.cli import parse_overrides, run_cli
 from jaxcsdac.evaluate import evaluate_run, format_table
@@ -23,7 +24,7 @@ from jaxcsdac.train.grid import (
 )
 from jaxcsdac.train.records import read_metrics
 from jaxcsdac.train.run import resolve_config, train_run
-from jaxcsdac.train.run_folder import prepare_run_folder
+from jaxcsdac.train.run_folder import RunFolder, prepare_run_folder
 
 
 def main(argv: list[str]) -> int:
@@ -36,8 +37,12 @@ def main(argv: list[str]) -> int:
     print(f"training {cfg.env}: {cfg.num_iterations} iterations x {cfg.num_envs} envs x "
           f"{cfg.unroll_length} steps", file=sys.stderr)
     out = train_run(cfg)
+    t0 = time.perf_counter()
     summary = evaluate_run(out["trainer"], out["state"], out["run_dir"], cfg.eval_episodes,
                            metrics_rows=read_metrics(out["run_dir"]))
+    folder = RunFolder(out["run_dir"])  # the command's wall time: training, then this
+    folder.write_json(folder.timing, {**folder.read_json(folder.timing),
+                                      "eval_wall_s": time.perf_counter() - t0})
     print(format_table(summary, f"{cfg.env}: {summary['episodes']} test episodes "
                                 f"({out['run_dir']})"))
     return 0
