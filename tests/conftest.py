@@ -1,4 +1,5 @@
 import os
+import shutil
 import tempfile
 
 # Tests compare float32 JAX against float64 references; keep JAX on CPU and quiet.
@@ -7,7 +8,9 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # and XLA's persistent cache (a fresh folder per session, inherited by the CLI tests'
 # subprocesses) turns each later compile of an identical program into a load. A hit runs
 # the same executable, so no number changes.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="jaxcsdac-xla-"))
+_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxcsdac-xla-")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # XLA:CPU logs an error-level line on every cache load about tuning flags of the host it
@@ -26,3 +29,8 @@ def pytest_configure(config):
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_optimization_level" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
+
+
+def pytest_unconfigure(config):
+    if _CACHE is not None:  # the session's own cache folder, not one the caller named
+        shutil.rmtree(_CACHE, ignore_errors=True)
