@@ -119,7 +119,7 @@ def grid_run(cfg: TrainConfig, grid: GridConfig,
     program (``train.grid.batch_layout``). Within a batch, chunks of ``log_every``
     iterations report progress and checkpoint the stacked state; a resumed grid skips
     evaluated batches and restores the interrupted one. ``progress_fn`` gets {"points",
-    "steps", "sps", "rows"} after each chunk (an exception there stops the grid as a kill
+    "iteration", "sps", "rows"} after each chunk (an exception there stops the grid as a kill
     would)."""
     t_start = time.perf_counter()
     points = grid_points(cfg, grid)

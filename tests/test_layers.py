@@ -5,6 +5,8 @@ not env objects); and no two modules import each other, directly or around a cyc
 
 import ast
 import pathlib
+import subprocess
+import sys
 
 import pytest
 
@@ -155,3 +157,18 @@ def function_level_imports() -> set[tuple[str, str]]:
 
 def test_imports_sit_at_module_level_but_the_documented_lazy_ones():
     assert function_level_imports() == LAZY
+
+
+def test_the_cart_pole_path_imports_neither_mujoco_nor_brax():
+    """What the lazy imports are for: the train CLI and a cart-pole trainer (config
+    validation included, which names the Ant's keys) in a fresh interpreter."""
+    code = ("import sys\n"
+            "from jaxcsdac.train.__main__ import main\n"
+            "from jaxcsdac.train.loop import make_train\n"
+            "from jaxcsdac.train.run import resolve_config\n"
+            "make_train(resolve_config({'env': 'cartpole'}))\n"
+            "print(sorted(m for m in ('mujoco', 'brax') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+

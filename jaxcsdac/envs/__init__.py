@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from jaxcsdac.config import ConfigError, split_overrides
+from jaxcsdac.envs.ant_config import AntConfig
 from jaxcsdac.envs.cartpole import CartPole, CartPoleConfig
 from jaxcsdac.envs.icps import (
     ICPSAction,
@@ -28,10 +29,6 @@ def plant_config_class(name: str) -> type:
     if name == "cartpole":
         return CartPoleConfig
     if name == "ant":
-        # lazy, here and in make_env: MuJoCo and MJX (slow to import) stay off the
-        # cart-pole path
-        from jaxcsdac.envs.ant import AntConfig
-
         return AntConfig
     raise ConfigError(f"env: unknown env {name!r}; choose one of {', '.join(ENV_NAMES)}")
 
@@ -55,6 +52,7 @@ def make_env(name: str, **config: Any) -> ICPSEnv:
     if name == "cartpole":
         plant = CartPole(cfg=plant_cfg)
     else:
+        # lazy: MuJoCo and MJX (slow to import) stay off the cart-pole path
         from jaxcsdac.envs.ant import make_ant
 
         plant = make_ant(plant_cfg)
