@@ -345,8 +345,7 @@ FIGURES = ("cartpole_methods.png", "ant_methods.png", "ant_learning_curves.png")
 
 
 def figures(results: dict, out: str) -> None:
-    figs = os.path.join(out, "figures")
-    os.makedirs(figs, exist_ok=True)
+    figs = RunFolder(out).figures()
     for part, keys in (("cartpole", ("updates", "mean_power_w", "mean_bs_power_w")),
                        ("ant", ("violations", "control_return", "episode_length"))):
         if part in results:
@@ -394,7 +393,7 @@ def run_paper(cfg: PaperConfig) -> dict:
         write_block(cfg.readme, cfg.block, md)
         docs, _ = figure_home(cfg.readme)
         for name in FIGURES:  # the figures the page shows, as docs/BLOCK_NAME.png
-            src = os.path.join(cfg.out, "figures", name)
+            src = RunFolder(cfg.out).figure(name, create=False)
             if os.path.isdir(docs) and os.path.exists(src):
                 shutil.copy(src, os.path.join(docs, f"{cfg.block}_{name}"))
     return results

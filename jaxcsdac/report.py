@@ -133,7 +133,7 @@ def grid_markdown(run_dir: str, page: str) -> str:
                      f"{pm(r, 'mean_bs_power_w', '{:.4g}')} | {pm(r, 'violations', '{:.1f}')} "
                      f"| {pm(r, 'control_return', '{:.1f}')} | {r['failed_episodes']} |")
     docs, link = figure_home(page)
-    fig = os.path.join(run_dir, "figures", "pareto_front.png")
+    fig = folder.figure("pareto_front.png", create=False)
     if os.path.isdir(docs) and os.path.exists(fig):
         shutil.copy(fig, os.path.join(docs, "grid_pareto_front.png"))
         lines += ["", f"![Pareto front of the grid]({link}grid_pareto_front.png)"]

@@ -88,9 +88,9 @@ class RunFolder:
         os.makedirs(self._at("figures"), exist_ok=True)
         return self._at("figures")
 
-    def figure(self, name: str) -> str:
-        """figures/NAME, the folder created."""
-        return os.path.join(self.figures(), name)
+    def figure(self, name: str, create: bool = True) -> str:
+        """figures/NAME, the folder created unless ``create`` is false (to read)."""
+        return os.path.join(self.figures() if create else self._at("figures"), name)
 
     def batch(self, index: int) -> RunFolder:
         """The folder of grid batch ``index`` (its metrics and checkpoints)."""
