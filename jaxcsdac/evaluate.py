@@ -22,7 +22,9 @@ from jaxcsdac import plots
 from jaxcsdac.cli import parse_overrides, run_cli
 from jaxcsdac.config import ConfigError, check_positive_int, check_type
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights
+from jaxcsdac.envs.allocation import audit
 from jaxcsdac.envs.icps import ICPSState
+from jaxcsdac.envs.ofdma import channel_gains
 from jaxcsdac.train.loop import (
     EPISODE_FIELDS,
     Trainer,
@@ -37,7 +39,12 @@ from jaxcsdac.train.run_folder import RunFolder
 Policy = Callable[[ICPSState, jax.Array], ICPSAction]
 EVAL_METRICS = ("episode_length", "updates", "delivered_updates", "violations",
                 "mean_power_w", "mean_bs_power_w", "control_return", "network_return",
-                "qos_ratio")
+                "qos_ratio", "urllc_power_w", "embb_power_w", "reference_power_w",
+                "embb_qos_ratio", "reference_embb_qos_ratio")
+# Per-step sums of the downlink audit (the allocator's minimum beside the policy's power),
+# kept in evaluation only: the per-step allocation is not worth its cost in training.
+AUDIT_FIELDS = ("urllc_energy", "embb_energy", "reference_energy", "embb_qos",
+                "reference_embb_qos")
 EVAL_SEED = 12345  # the test episodes' key, the same for every run and grid point
 RECOVERY_SEED = 54321  # the displaced episodes' key: other initial states than the standard
 
@@ -75,31 +82,87 @@ def episode_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int
 
         def body(carry, kk):
             state, alive, sums = carry
-            nxt = env.step(state, policy(state, kk))
-            inc = episode_increments(nxt)
-            sums = jax.tree.map(lambda s, v: s + alive * v, sums, inc)
+            action = policy(state, kk)
+            nxt = env.step(state, action)
             info = nxt.info
+            check = audit(channel_gains(state.channel, env.params), action.beta,
+                          action.assign, action.power, env.params)
+            inc = {**episode_increments(nxt), **audit_increments(check, info.qos, env)}
+            sums = jax.tree.map(lambda s, v: s + alive * v, sums, inc)
             trace = {"alive": alive, "plant_obs": nxt.info.final_base_obs[: env.plant.obs_size],
                      "u_applied": info.u_applied, "beta": info.beta,
                      "delivered": info.delivered, "tx_power": info.tx_power,
                      "total_power": info.total_power, "constraint": info.constraint,
-                     "qos": info.qos}
+                     "qos": info.qos, "user_power": check.user_power,
+                     "user_need": check.user_need,
+                     "distance": state.channel.distance}
             alive = alive * (1.0 - nxt.done)
             return (nxt, alive, sums), trace
 
-        sums = {f: jnp.float32(0.0) for f in EPISODE_FIELDS}
+        sums = {f: jnp.float32(0.0) for f in EPISODE_FIELDS + AUDIT_FIELDS}
         (_, _, sums), trace = jax.lax.scan(body, (state, jnp.float32(1.0), sums),
                                            jax.random.split(k_run, steps))
         # the last step (0-based) with C > 0, -1 if none: transient or persistent violations;
         # from the trace, so that the scanned episode is the same program as without it
         hit = (trace["constraint"] > 0) & (trace["alive"] > 0)
         last = jnp.max(jnp.where(hit, jnp.arange(steps, dtype=jnp.int32), -1))
-        per = {**episode_summary(sums), "last_violation_step": last}
+        per = {**episode_summary(sums), **audit_summary(sums),
+               "last_violation_step": last}
         if displaced:  # only here: the standard episodes stay the same program
             per["recovery_steps"] = recovery_steps(per["episode_length"], last, steps)
         return per, trace
 
     return jax.vmap(one)(jax.random.split(key, episodes))
+
+
+def audit_increments(check, qos: jax.Array, env: ICPSEnv) -> dict:
+    """One step's additions to the audit sums: the power radiated to the URLLC and to the
+    eMBB users, the allocator's, and the served share of eMBB users (the policy's and the
+    allocator's)."""
+    nc = env.params.num_urllc
+    return {
+        "urllc_energy": check.user_power[:nc].sum(),
+        "embb_energy": check.user_power[nc:].sum(),
+        "reference_energy": check.reference_power,
+        "embb_qos": qos[nc:].mean() if env.num_users > nc else jnp.float32(1.0),
+        "reference_embb_qos": check.reference_embb_qos,
+    }
+
+
+def audit_summary(sums: dict) -> dict:
+    """Per-episode means of the audit sums."""
+    n = jnp.maximum(sums["episode_length"], 1.0)
+    return {
+        "urllc_power_w": sums["urllc_energy"] / n,
+        "embb_power_w": sums["embb_energy"] / n,
+        "reference_power_w": sums["reference_energy"] / n,
+        "embb_qos_ratio": sums["embb_qos"] / n,
+        "reference_embb_qos_ratio": sums["reference_embb_qos"] / n,
+    }
+
+
+def user_power_rows(trace: dict, num_urllc: int) -> list[dict]:
+    """Per user, over the test steps where it needed service and held a sub-carrier: the
+    mean power radiated to it and the least that meets its rate there (W), and the margin
+    10 log10(power / need) in dB (mean, min, max). trace: ``run_episodes``'s, with
+    user_power and user_need (E, T, N). Numpy in, JSON-ready rows out."""
+    power = np.asarray(trace["user_power"], np.float64)
+    need = np.asarray(trace["user_need"], np.float64)
+    counted = (np.asarray(trace["alive"])[..., None] > 0) & (need > 0) & (power > 0)
+    rows = []
+    for n in range(power.shape[-1]):
+        m = counted[..., n]
+        margin = 10.0 * np.log10(power[..., n][m] / need[..., n][m])
+        any_ = bool(m.any())
+        rows.append({
+            "user": n, "kind": "urllc" if n < num_urllc else "embb", "steps": int(m.sum()),
+            "power_w": float(power[..., n][m].mean()) if any_ else None,
+            "need_w": float(need[..., n][m].mean()) if any_ else None,
+            "margin_db": float(margin.mean()) if any_ else None,
+            "min_margin_db": float(margin.min()) if any_ else None,
+            "max_margin_db": float(margin.max()) if any_ else None,
+        })
+    return rows
 
 
 def recovery_steps(episode_length, last_violation_step, steps: int):
@@ -133,6 +196,8 @@ def summarize(per_episode: dict, episode_length: int) -> dict:
     rows = [{k: float(per[k][i]) for k in EVAL_METRICS} for i in range(n)]
     full = int((per["episode_length"] >= episode_length).sum())
     updates = per["updates"]
+    steps = per["episode_length"]
+    reference = (per["reference_power_w"] * steps).sum()
     delivered_all = (per["delivered_updates"] >= updates).astype(float)
     ratio = np.where(updates > 0, per["delivered_updates"] / np.maximum(updates, 1), 1.0)
     return {
@@ -145,6 +210,9 @@ def summarize(per_episode: dict, episode_length: int) -> dict:
                            if updates.sum() > 0 else None),
         "episodes_all_delivered": int(delivered_all.sum()),
         "min_episode_delivery_ratio": float(ratio.min()),
+        # radiated power over the allocator's on the same steps (None: it needs none)
+        "power_ratio": (float((per["mean_power_w"] * steps).sum() / reference)
+                        if reference > 0 else None),
         # the latest step of any test episode with C > 0 (None: no violation at all)
         "last_violation_step": _last_violation(per_episode),
         "per_episode": rows,
@@ -224,6 +292,9 @@ def format_table(summary: dict, title: str = "") -> str:
     delivered = "n/a (no update sent)" if ratio is None else f"{100 * ratio:.2f}%"
     lines.append(f"full-length episodes: {summary['full_length_episodes']}/{summary['episodes']}"
                  f"; updates delivered: {delivered}")
+    if summary.get("power_ratio") is not None:
+        lines.append(f"radiated power / the allocator's on the same steps: "
+                     f"{summary['power_ratio']:.3g}")
     if summary.get("recovery"):
         lines.append(format_recovery(summary["recovery"]))
     return "\n".join(lines)
@@ -250,6 +321,7 @@ def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes
                               weights, displaced=False)
     summary = summarize(per, trainer.env.episode_length)
     summary["deterministic"] = deterministic
+    summary["users"] = user_power_rows(trace, trainer.env.params.num_urllc)
     recovery_episodes = episodes if recovery_episodes is None else recovery_episodes
     rec_trace = None
     if recovery_episodes > 0:
@@ -260,6 +332,8 @@ def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes
         folder.write_json(folder.eval, summary)
         trace = jax.tree.map(np.asarray, trace)
         plots.episode_figures(trace, trainer.env, folder.figures())
+        plots.power_against_need(trace, trainer.env.params.num_urllc,
+                                 folder.figure("power_vs_need.png"))
         if rec_trace is not None:
             plots.recovery_figure(jax.tree.map(np.asarray, rec_trace), trainer.env,
                                   folder.figure("recovery.png"))

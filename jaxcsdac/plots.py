@@ -94,6 +94,38 @@ def episode_figures(trace: dict, env, out_dir: str, episode: int = 0) -> None:
     plt.close(fig)
 
 
+def power_against_need(trace: dict, num_urllc: int, path: str) -> None:
+    """The power each user was given against the least that meets its rate, against its
+    distance: one point per (test episode, user), means over the steps where it needed
+    service and held a sub-carrier. trace: ``evaluate.run_episodes``'s (E, T, N) arrays."""
+    power = np.asarray(trace["user_power"], np.float64)
+    need = np.asarray(trace["user_need"], np.float64)
+    dist = np.asarray(trace["distance"], np.float64)
+    m = (np.asarray(trace["alive"])[..., None] > 0) & (need > 0) & (power > 0)
+    count = np.maximum(m.sum(1), 1)  # (E, N)
+    has = m.sum(1) > 0
+
+    def mean_over_steps(x):
+        return (np.where(m, x, 0.0).sum(1) / count)[has]
+
+    dbm = lambda w: 10.0 * np.log10(w) + 30.0  # noqa: E731
+    d, p, q = mean_over_steps(dist), mean_over_steps(power), mean_over_steps(need)
+    kind = np.broadcast_to(np.arange(power.shape[-1]) < num_urllc, has.shape)[has]
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for sel, name, color in ((kind, "URLLC", "C3"), (~kind, "eMBB", "C0")):
+        if sel.any():
+            ax.scatter(d[sel], dbm(p[sel]), s=12, color=color, label=f"{name}: given")
+            ax.scatter(d[sel], dbm(q[sel]), s=12, color=color, marker="x", alpha=0.6,
+                       label=f"{name}: least that meets its rate")
+    ax.set_xlabel("distance (m)")
+    ax.set_ylabel("power on its sub-carrier (dBm)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def recovery_figure(trace: dict, env, path: str, shown: int = 16) -> None:
     """The UUB recovery test's displaced episodes: C(s) after each step while alive, for
     the first ``shown`` episodes (C > 0: outside the bound). trace: per-step arrays

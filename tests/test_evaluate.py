@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jaxcsdac.envs import Weights, make_env
+from jaxcsdac.envs.allocation import AllocationConfig
 from jaxcsdac.evaluate import (
     EVAL_METRICS,
     evaluate_run,
@@ -181,3 +182,35 @@ def test_cli_lists_recovery_episodes_among_its_keys(tmp_path, capsys):
 
     assert run_cli(main, [f"run_dir={tmp_path}", "recovery=3"]) == 2
     assert "recovery_episodes" in capsys.readouterr().err
+
+
+def test_the_allocator_audits_at_its_margin_and_the_users_rows_add_up(tmp_path):
+    """The model-based baseline's downlink is the allocator: its radiated power is the
+    reference, every served user sits at the allocator's margin (1.01, +0.043 dB), and the
+    eMBB QoS is the reference's. A policy at twice the power audits at 2x."""
+    from jaxcsdac import plots
+    from jaxcsdac.baselines import run_model_based_episodes
+    from jaxcsdac.evaluate import user_power_rows
+
+    env = make_env("cartpole")
+    per, trace = run_model_based_episodes(env, jax.random.PRNGKey(2), 3, 0.2, W)
+    s = summarize(jax.tree.map(np.asarray, per), env.episode_length)
+    assert s["power_ratio"] == pytest.approx(1.0, rel=1e-5)
+    np.testing.assert_allclose(s["mean"]["embb_qos_ratio"], s["mean"]["reference_embb_qos_ratio"])
+    np.testing.assert_allclose(s["mean"]["urllc_power_w"] + s["mean"]["embb_power_w"],
+                               s["mean"]["mean_power_w"], rtol=1e-5)
+    rows = user_power_rows(jax.tree.map(np.asarray, trace), env.params.num_urllc)
+    assert [r["kind"] for r in rows] == ["urllc"] + ["embb"] * 8
+    updates = int(np.asarray(per["updates"]).sum())
+    assert rows[0]["steps"] == updates  # the gateway needs service only at beta = 1
+    for r in rows:
+        assert r["min_margin_db"] == pytest.approx(10 * np.log10(1.01), abs=2e-3)
+        assert r["max_margin_db"] == pytest.approx(10 * np.log10(1.01), abs=2e-3)
+    plots.power_against_need(jax.tree.map(np.asarray, trace), 1, str(tmp_path / "p.png"))
+    assert (tmp_path / "p.png").stat().st_size > 0
+    # the same design with twice the allocator's margin: twice the power, same QoS
+    per2, _ = run_model_based_episodes(env, jax.random.PRNGKey(2), 3, 0.2, W,
+                                       allocation=AllocationConfig(margin=2.02))
+    s2 = summarize(jax.tree.map(np.asarray, per2), env.episode_length)
+    assert s2["power_ratio"] == pytest.approx(2.0, rel=1e-4)
+    assert s2["mean"]["embb_qos_ratio"] == s["mean"]["embb_qos_ratio"]

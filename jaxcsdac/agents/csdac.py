@@ -9,7 +9,11 @@ Base module (DAC over beta and u): pi_H0 and pi_L0 are PPO actors on the same sa
 - ``lyapunov_form=paper``: lambda * Delta, Delta the decrease term of Theorem 1 computed with
   a' drawn from the current policies at s' (reparameterized u', expectation over beta'),
   lambda by dual ascent on Delta per minibatch (eqs. upsilon, stability, lambda).
-First module (DAC over A and P): pi_H1 and pi_L1 are PPO actors with critic V^1.
+First module (DAC over A and P): pi_H1 and pi_L1 are PPO actors with critic V^1. With
+``power_advantage=subcarrier`` (default) pi_L1 learns instead from a per-sub-carrier
+advantage: each sub-carrier's own reward (its user's weighted QoS, its power priced per dB;
+``envs.ofdma.subcarrier_reward``) against V^L1, a per-sub-carrier baseline, one clipped
+ratio per sub-carrier. ``shared`` is the paper's: R^1's GAE advantage for both actors.
 """
 
 from __future__ import annotations
@@ -66,6 +70,23 @@ class AgentConfig:
     power_init: float = 0.6  # initial mean unit power level (0.6: about +2 dBm)
     u_log_std: float = -0.5
     power_log_std: float = -3.0
+    # pi_L1's network: "subcarrier" (one MLP shared by the sub-carriers, over each one's
+    # user, gain and beta) or "joint" (one MLP over s^1 and A, the paper's)
+    power_policy: str = "subcarrier"
+    # pi_L1's advantage: "subcarrier" (each sub-carrier's own reward against V^L1) or
+    # "shared" (R^1's GAE advantage, the paper's)
+    power_advantage: str = "subcarrier"
+    power_db_cost: float = 0.01  # the per-sub-carrier reward's price of one dB of power
+    # pi_H1 gives no sub-carrier to a URLLC user at beta = 0: with no packet to carry that
+    # choice is dominated (the allocator never makes it), and masked it need not be learned
+    mask_idle_urllc: bool = True
+    # the per-sub-carrier pi_L1 and V^L1 (J evaluations each; a user's power need is a
+    # simple curve of its gain)
+    power_hidden: tuple[int, ...] = (32, 32)
+    # pi_L1's log-std learns this much faster than the rest: a Gaussian mean settles about
+    # 3 sigma above the rate's threshold, so the spread must shrink within the run (at the
+    # common rate its log moves ~0.6 in the cart-pole budget)
+    power_std_lr_scale: float = 10.0
 
 
 @struct.dataclass
@@ -80,10 +101,11 @@ class Decision:
     logp_h0: jax.Array
     logp_l0: jax.Array
     logp_h1: jax.Array
-    logp_l1: jax.Array
+    logp_l1: jax.Array  # (J,) per sub-carrier, 0 where unassigned
     v0: jax.Array
     v1: jax.Array
     vc: jax.Array  # Gamma_C(s) of the cost critic (0 when Gamma_C is a function of (s, a))
+    v_l1: jax.Array  # (J,) V^L1 per sub-carrier (0 without the per-sub-carrier advantage)
 
 
 @struct.dataclass
@@ -106,6 +128,8 @@ class Batch:
     target0: jax.Array
     adv1: jax.Array
     target1: jax.Array
+    adv_l1: jax.Array  # (S, J) pi_L1's per-sub-carrier advantage (power_advantage=subcarrier)
+    target_l1: jax.Array  # (S, J) V^L1's target
     target_c: jax.Array  # the cost critic's target (contraction form, advantage gradient)
     constraint: jax.Array
     terminated: jax.Array
@@ -118,7 +142,10 @@ class CSDACAgent:
     def __init__(self, sizes: NetworkSizes, cfg: AgentConfig):
         self.sizes, self.cfg = sizes, cfg
         self.nets = CSDACNetworks(sizes, cfg.hidden, cfg.power_init, cfg.u_log_std,
-                                  cfg.power_log_std, cost_critic=self.cost_critic)
+                                  cfg.power_log_std, cost_critic=self.cost_critic,
+                                  power_policy=cfg.power_policy,
+                                  power_baseline=self.subcarrier_credit,
+                                  power_hidden=cfg.power_hidden)
 
     @property
     def cost_critic(self) -> bool:
@@ -126,6 +153,17 @@ class CSDACAgent:
         (contraction form, advantage gradient); else Gamma_C(s, beta, u) as in the paper."""
         return (self.cfg.lyapunov_form == "contraction"
                 and self.cfg.lyapunov_gradient == "advantage")
+
+    @property
+    def subcarrier_credit(self) -> bool:
+        """True when pi_L1 learns from per-sub-carrier advantages against V^L1."""
+        return self.cfg.power_advantage == "subcarrier"
+
+    @property
+    def network_names(self) -> tuple[str, ...]:
+        """The parameter dict's keys, one per network."""
+        names = ("pi_h0", "pi_l0", "v0", "gamma_c", "pi_h1", "pi_l1", "v1")
+        return names + (("v_l1",) if self.subcarrier_credit else ())
 
     def init(self, key: jax.Array) -> dict:
         return self.nets.init(key)
@@ -142,9 +180,53 @@ class CSDACAgent:
     def _control_input(self, obs0, beta):
         return jnp.concatenate([obs0, jnp.asarray(beta, obs0.dtype)[..., None]], -1)
 
-    def _power_input(self, obs1_full, assign):
+    def subcarrier_features(self, obs1_full: jax.Array, assign: jax.Array) -> jax.Array:
+        """x_j for each sub-carrier j: onehot of its user A_j (N+1), that user's channel
+        feature on j (0 when unassigned or unobserved), and beta[k] (the obs' last entry).
+        obs1_full: (..., F + 1), assign: (..., J) -> (..., J, N + 3)."""
+        s = self.sizes
+        n, j, c = s.num_users, s.num_subcarriers, s.channel_features
+        start = n + j * (n + 1)
+        user = jnp.minimum(assign, n - 1)
+        if c == 0:
+            gain = jnp.zeros(assign.shape, obs1_full.dtype)
+        elif c == n:
+            gain = jnp.take_along_axis(obs1_full[..., start:start + n], user, axis=-1)
+        else:  # (N, J), user-major: user A_j's entry on sub-carrier j
+            flat = user * j + jnp.arange(j)
+            gain = jnp.take_along_axis(obs1_full[..., start:start + n * j], flat, axis=-1)
+        gain = jnp.where(assign < n, gain, 0.0)
+        beta = jnp.broadcast_to(obs1_full[..., -1:], assign.shape)
+        onehot = jax.nn.one_hot(assign, n + 1, dtype=obs1_full.dtype)
+        return jnp.concatenate([onehot, gain[..., None], beta[..., None]], -1)
+
+    def subcarrier_logits(self, params: dict, obs1_full: jax.Array) -> jax.Array:
+        """pi_H1's (..., J, N+1) logits; with ``mask_idle_urllc`` the URLLC users' are
+        -1e9 where beta[k] (obs1_full's last entry) is 0."""
+        logits = self.nets.subcarrier_policy.apply(params["pi_h1"], obs1_full)
+        if not self.cfg.mask_idle_urllc:
+            return logits
+        s = self.sizes
+        urllc = jnp.arange(s.num_users + 1) < s.num_urllc
+        idle = (obs1_full[..., -1] == 0)[..., None, None]
+        return jnp.where(urllc & idle, -1e9, logits)
+
+    def power_distribution(self, params: dict, obs1_full: jax.Array, assign: jax.Array):
+        """pi_L1's Gaussian over the (J,) unit power levels: (mean, log_std), (..., J)."""
+        if self.cfg.power_policy == "subcarrier":
+            x = self.subcarrier_features(obs1_full, assign)
+            return self.nets.power_policy.apply(params["pi_l1"], x, assign)
         onehot = jax.nn.one_hot(assign, self.sizes.num_users + 1)
-        return jnp.concatenate([obs1_full, onehot.reshape(assign.shape[:-1] + (-1,))], -1)
+        x = jnp.concatenate([obs1_full, onehot.reshape(assign.shape[:-1] + (-1,))], -1)
+        return self.nets.power_policy.apply(params["pi_l1"], x)
+
+    def power_value(self, params: dict, obs1_full: jax.Array, assign: jax.Array
+                    ) -> jax.Array:
+        """V^L1 per sub-carrier, (..., J); zeros without the per-sub-carrier advantage."""
+        if not self.subcarrier_credit:
+            return jnp.zeros(assign.shape, obs1_full.dtype)
+        x = self.subcarrier_features(obs1_full, assign)
+        return self.nets.power_value.apply(params["v_l1"], x)
 
     def _assigned(self, assign):
         return (assign < self.sizes.num_users).astype(jnp.float32)
@@ -167,13 +249,12 @@ class CSDACAgent:
         u_raw = mean_u if deterministic else mean_u + jnp.exp(log_std_u) * noise_u
 
         obs1_full = cascade_first_obs(obs1, beta)
-        logits1 = nets.subcarrier_policy.apply(params["pi_h1"], obs1_full)
+        logits1 = self.subcarrier_logits(params, obs1_full)
         if deterministic:
             assign = jnp.argmax(logits1, -1).astype(jnp.int32)
         else:
             assign = jax.random.categorical(ka, logits1).astype(jnp.int32)
-        mean_p, log_std_p = nets.power_policy.apply(
-            params["pi_l1"], self._power_input(obs1_full, assign))
+        mean_p, log_std_p = self.power_distribution(params, obs1_full, assign)
         noise_p = jax.random.normal(kp, mean_p.shape)
         level = mean_p if deterministic else mean_p + jnp.exp(log_std_p) * noise_p
 
@@ -185,11 +266,11 @@ class CSDACAgent:
             logp_h0=ppo.categorical_log_prob(logits0, beta),
             logp_l0=ppo.gaussian_log_prob(u_raw, mean_u, log_std_u).sum(-1),
             logp_h1=ppo.categorical_log_prob(logits1, assign).sum(-1),
-            logp_l1=(ppo.gaussian_log_prob(level, mean_p, log_std_p)
-                     * self._assigned(assign)).sum(-1),
+            logp_l1=ppo.gaussian_log_prob(level, mean_p, log_std_p) * self._assigned(assign),
             v0=nets.base_value.apply(params["v0"], obs0)[0],
             v1=nets.first_value.apply(params["v1"], obs1_full)[0],
             vc=self.cost_value(params, obs0),
+            v_l1=self.power_value(params, obs1_full, assign),
         )
 
     def base_value(self, params: dict, obs0: jax.Array) -> jax.Array:
@@ -257,30 +338,45 @@ class CSDACAgent:
         # First module: PPO for pi_H1 and pi_L1.
         adv1 = ppo.normalize(mb.adv1)
         obs1_full = cascade_first_obs(mb.obs1, mb.beta)
-        logits1 = nets.subcarrier_policy.apply(params["pi_h1"], obs1_full)
+        logits1 = self.subcarrier_logits(params, obs1_full)
         logp_h1 = ppo.categorical_log_prob(logits1, mb.assign).sum(-1)
         loss_h1, clip_h1 = ppo.clipped_surrogate(logp_h1, mb.logp_h1, adv1, cfg.clip_eps)
         ent_h1 = ppo.categorical_entropy(logits1).sum(-1).mean()
-        mean_p, log_std_p = nets.power_policy.apply(
-            params["pi_l1"], self._power_input(obs1_full, mb.assign))
-        logp_l1 = (ppo.gaussian_log_prob(mb.power_level, mean_p, log_std_p)
-                   * self._assigned(mb.assign)).sum(-1)
-        loss_l1, clip_l1 = ppo.clipped_surrogate(logp_l1, mb.logp_l1, adv1, cfg.clip_eps)
+        loss_l1, clip_l1, loss_vl1 = self._power_terms(params, obs1_full, mb, adv1)
         v1 = self.first_value(params, obs1_full)
         loss_v1 = ppo.value_loss(v1, mb.target1, cfg.value_loss)
 
         total = (loss_h0 + loss_l0 + loss_stab + loss_v0 + loss_gamma
-                 + loss_h1 + loss_l1 + loss_v1
+                 + loss_h1 + loss_l1 + loss_v1 + loss_vl1
                  - cfg.entropy_coef * (ent_h0 + ent_h1))
         diag = {
             "loss_pi_h0": loss_h0, "loss_pi_l0": loss_l0, "loss_v0": loss_v0,
             "loss_gamma_c": loss_gamma, "delta": jax.lax.stop_gradient(delta),
             "loss_pi_h1": loss_h1, "loss_pi_l1": loss_l1, "loss_v1": loss_v1,
+            "loss_v_l1": loss_vl1,
             "entropy_h0": ent_h0, "entropy_h1": ent_h1,
             "clip_frac_h0": clip_h0, "clip_frac_l0": clip_l0,
             "clip_frac_h1": clip_h1, "clip_frac_l1": clip_l1,
         }
         return total, diag
+
+    def _power_terms(self, params: dict, obs1_full: jax.Array, mb: Batch, adv1: jax.Array):
+        """pi_L1's clipped surrogate and V^L1's loss. Per-sub-carrier credit: one ratio and
+        one advantage per assigned sub-carrier (R^1 is a sum over sub-carriers and p_j moves
+        only its own term, so the other terms are noise to p_j's gradient); shared: the
+        joint ratio of all J powers on R^1's advantage."""
+        mean_p, log_std_p = self.power_distribution(params, obs1_full, mb.assign)
+        assigned = self._assigned(mb.assign)
+        logp = ppo.gaussian_log_prob(mb.power_level, mean_p, log_std_p) * assigned
+        if not self.subcarrier_credit:
+            loss, clip = ppo.clipped_surrogate(logp.sum(-1), mb.logp_l1.sum(-1), adv1,
+                                               self.cfg.clip_eps)
+            return loss, clip, jnp.float32(0.0)
+        adv = ppo.normalize(mb.adv_l1, assigned)
+        loss, clip = ppo.clipped_surrogate(logp, mb.logp_l1, adv, self.cfg.clip_eps,
+                                           mask=assigned)
+        err = self.power_value(params, obs1_full, mb.assign) - mb.target_l1
+        return loss, clip, 0.5 * ppo.masked_mean(err * err, assigned)
 
     def _stability_terms(self, params: dict, mb: Batch, key: jax.Array):
         """Gamma_C(s, a)'s regression (eq. upsilon) on D^Lambda and Delta (eq. stability)

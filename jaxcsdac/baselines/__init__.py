@@ -2,7 +2,6 @@
 for cart-pole (LQR + Luo's event trigger + minimum-power allocation), and unconstrained RL:
 Brax's SAC on the env's Brax interface (``sac``)."""
 
-from jaxcsdac.baselines.allocation import Allocation, AllocationConfig, allocate
 from jaxcsdac.baselines.etc import ETCConfig, etc_trigger
 from jaxcsdac.baselines.lqr import LQRConfig, linearize, lqr_gain
 from jaxcsdac.baselines.model_based import (
@@ -12,6 +11,7 @@ from jaxcsdac.baselines.model_based import (
     model_based_policy,
     run_model_based_episodes,
 )
+from jaxcsdac.envs.allocation import Allocation, AllocationConfig, allocate
 
 _SAC = ("SACConfig", "evaluate_sac", "sac_policy", "train_sac")
 

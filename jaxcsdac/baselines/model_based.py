@@ -24,11 +24,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxcsdac.baselines.allocation import AllocationConfig, allocate
 from jaxcsdac.baselines.etc import ETCConfig, etc_trigger, last_sent
 from jaxcsdac.baselines.lqr import LQRConfig, lqr_gain, lqr_input
 from jaxcsdac.config import ConfigError
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights
+from jaxcsdac.envs.allocation import AllocationConfig, allocate
 from jaxcsdac.envs.icps import ICPSState
 from jaxcsdac.envs.ofdma import channel_gains
 from jaxcsdac.evaluate import run_episodes
@@ -54,6 +54,10 @@ class ETCState:
         return self.env.done
 
     @property
+    def channel(self):
+        return self.env.channel
+
+    @property
     def reward_base(self) -> jax.Array:
         return self.env.reward_base
 
@@ -75,6 +79,14 @@ class ETCEnv:
     @property
     def episode_length(self) -> int:
         return self.env.episode_length
+
+    @property
+    def params(self):
+        return self.env.params
+
+    @property
+    def num_users(self) -> int:
+        return self.env.num_users
 
     def reset(self, key: jax.Array, weights: Weights,
               displaced: bool | jax.Array | None = None) -> ETCState:

@@ -194,10 +194,12 @@ class ICPSEnv:
     def first_obs_size(self) -> int:
         """Size of ``ICPSObs.first``; the first module's input is one more (beta[k])."""
         n, j = self.num_users, self.num_subcarriers
-        return n + j * (n + 1) + self._channel_feature_size
+        return n + j * (n + 1) + self.channel_feature_size
 
     @property
-    def _channel_feature_size(self) -> int:
+    def channel_feature_size(self) -> int:
+        """The first obs' last entries: one gain feature per user, per (user, sub-carrier)
+        pair under fading (user-major), or none (``paper_obs``)."""
         if self.cfg.paper_obs:
             return 0
         n, j = self.num_users, self.num_subcarriers

@@ -269,6 +269,29 @@ def network_reward(
     return jnp.where(link.cap_exceeded > 0, -mu2, -link.total_power + mu3 * served.sum())
 
 
+def subcarrier_reward(qos: jax.Array, cap_exceeded: jax.Array, assign: jax.Array,
+                      power: jax.Array, mu2: jax.Array, mu3: jax.Array, db_cost: float,
+                      params: NetworkParams) -> jax.Array:
+    """R^1 split over the sub-carriers, with power priced per dB (the power policy's credit).
+
+    Sub-carrier j held by user n earns mu3 w_n s^N_n of its user, less ``db_cost`` per dB
+    of its power above the action's floor; past the power cap every held sub-carrier
+    shares -mu2; an unassigned one earns 0. R^1 itself prices watts, in which an eMBB
+    user's microwatt and the URLLC user's milliwatt differ by 10^3 and both vanish beside
+    the QoS terms; per dB every user's power need is priced alike.
+    qos: (N,) s^N and cap_exceeded of the step's ``Downlink``; assign: (J,) in [0, N];
+    power: (J,) W -> (J,)."""
+    n = params.num_users
+    is_urllc = jnp.arange(n) < params.num_urllc
+    served = jnp.where(is_urllc, params.urllc_qos_weight, 1.0) * qos
+    held = assign < n
+    earned = mu3 * jnp.concatenate([served, jnp.zeros((1,), served.dtype)])[assign]
+    db = 10.0 * jnp.log10(jnp.maximum(power, params.min_power_w) / params.min_power_w)
+    share = -mu2 / jnp.maximum(held.sum(), 1)
+    r = jnp.where(cap_exceeded > 0, share, earned - db_cost * db)
+    return jnp.where(held, r, 0.0)
+
+
 def urllc_delivered(link: Downlink, params: NetworkParams) -> jax.Array:
     """1.0 when every URLLC user's rate carries L_c within T_c (condition C6)."""
     ok = link.user_rate[: params.num_urllc] >= params.urllc_rate_bps

@@ -105,11 +105,13 @@ class TrainConfig:
             "config", elsewhere=other_envs,
         )
         agent_kw = groups["agent"]
-        if "hidden" in agent_kw:
-            hidden = agent_kw["hidden"]
-            if not isinstance(hidden, (list, tuple)) or not hidden:
-                raise ConfigError(f"hidden: expected a list of layer widths, got {hidden!r}")
-            agent_kw["hidden"] = tuple(hidden)
+        for name in ("hidden", "power_hidden"):
+            if name in agent_kw:
+                hidden = agent_kw[name]
+                if not isinstance(hidden, (list, tuple)) or not hidden:
+                    raise ConfigError(f"{name}: expected a list of layer widths, got "
+                                      f"{hidden!r}")
+                agent_kw[name] = tuple(hidden)
         env_kw = {**groups["icps"], **groups["network"], **groups["plant"]}
         try:
             agent = AgentConfig(**agent_kw)
@@ -136,6 +138,11 @@ register_specs(AgentConfig, {
     "alpha3": Spec(ge=0.0),
     "rho": Spec(ge=0.0),
     "lyapunov_form": Spec(choices=("contraction", "paper")),
+    "power_policy": Spec(choices=("subcarrier", "joint")),
+    "power_advantage": Spec(choices=("subcarrier", "shared")),
+    "power_db_cost": Spec(ge=0.0),
+    "power_hidden": Spec(ge=1),
+    "power_std_lr_scale": Spec(gt=0.0),
     "lyapunov_gradient": Spec(choices=("advantage", "reparam")),
     "lyapunov_horizon": Spec(ge=1),
     "lyapunov_target": Spec(choices=("cost", "discounted")),

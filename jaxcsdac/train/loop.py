@@ -24,7 +24,7 @@ from jaxcsdac.agents.networks import NetworkSizes
 from jaxcsdac.agents.normalization import RunningStats
 from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights, make_env
 from jaxcsdac.envs.icps import ICPSState
-from jaxcsdac.envs.ofdma import power_from_unit
+from jaxcsdac.envs.ofdma import power_from_unit, subcarrier_reward
 from jaxcsdac.metrics import EPISODE_FIELDS, episode_increments, episode_summary
 from jaxcsdac.train.config import TrainConfig
 
@@ -67,15 +67,28 @@ class Trainer:
     # --- helpers ---
     def _optimizer(self) -> optax.GradientTransformation:
         cfg = self.cfg
-        lr = cfg.learning_rate
-        if cfg.anneal_lr:
-            updates = cfg.num_iterations * cfg.update_epochs * cfg.num_minibatches
-            lr = optax.linear_schedule(cfg.learning_rate, 0.0, updates)
-        chain = lambda: optax.chain(  # noqa: E731
-            optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
-        names = ("pi_h0", "pi_l0", "v0", "gamma_c", "pi_h1", "pi_l1", "v1")
-        # One Adam per network, so that each module's gradient clip is its own.
-        return optax.multi_transform({n: chain() for n in names}, {n: n for n in names})
+        updates = cfg.num_iterations * cfg.update_epochs * cfg.num_minibatches
+
+        def chain(scale=1.0):
+            lr = cfg.learning_rate * scale
+            if cfg.anneal_lr:
+                lr = optax.linear_schedule(lr, 0.0, updates)
+            return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
+
+        names = self.agent.network_names
+        # One Adam per network, so that each module's gradient clip is its own; pi_L1's
+        # log-std has its own, at its own rate.
+        transforms = {n: chain() for n in names}
+        transforms["power_log_std"] = chain(self.agent.cfg.power_std_lr_scale)
+
+        def labels(params):
+            out = {n: n for n in names}
+            out["pi_l1"] = jax.tree_util.tree_map_with_path(
+                lambda path, _: ("power_log_std" if path[-1].key == "log_std" else "pi_l1"),
+                params["pi_l1"])
+            return out
+
+        return optax.multi_transform(transforms, labels)
 
     def _norm0(self, ts: TrainState, x):
         return ts.obs0_stats.normalize(x, self.cfg.normalize_obs)
@@ -136,7 +149,7 @@ class Trainer:
                 r0=nxt.reward_base, r1=nxt.reward_first, terminated=info.terminated,
                 done=nxt.done, constraint=info.constraint, beta=info.beta,
                 delivered=info.delivered, tx_power=info.tx_power,
-                bs_power=info.total_power, qos=info.qos.mean(-1),
+                bs_power=info.total_power, qos=info.qos.mean(-1), user_qos=info.qos,
                 cap=info.cap_exceeded,
             )
             return (nxt, running, done_sums, done_count), out
@@ -186,6 +199,7 @@ class Trainer:
                                 cfg.gae_lambda)
         if cfg.value_target == "td":
             target1 = ppo.td_targets(r1, v1_next, no_end, cfg.gamma_first)
+        adv_l1, target_l1 = self._power_credit(traj, env_state.weights)
         in_lambda = (traj["constraint"] >= agent.cfg.rho).astype(jnp.float32)
         replay = lyapunov.replay_mask(in_lambda, traj["done"])
         batch = Batch(
@@ -193,10 +207,31 @@ class Trainer:
             beta=dec.beta, u_raw=dec.u_raw, u_applied=traj["u_applied"], assign=dec.assign,
             power_level=dec.power_level, logp_h0=dec.logp_h0, logp_l0=dec.logp_l0,
             logp_h1=dec.logp_h1, logp_l1=dec.logp_l1, adv0=adv0, target0=target0,
-            adv1=adv1, target1=target1, target_c=target_c, constraint=traj["constraint"],
+            adv1=adv1, target1=target1, adv_l1=adv_l1, target_l1=target_l1,
+            target_c=target_c, constraint=traj["constraint"],
             terminated=traj["terminated"], replay=replay,
         )
         return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batch)
+
+    def _power_credit(self, traj: dict, weights: Weights):
+        """pi_L1's per-sub-carrier advantage and V^L1's target, (T, B, J): each step's
+        ``subcarrier_reward`` on the first module's reward scale, against V^L1 with no
+        bootstrap (a sub-carrier's power moves only its own step's reward). Zeros when
+        pi_L1 learns from R^1's shared advantage."""
+        dec = traj["dec"]
+        if not self.agent.subcarrier_credit:
+            zeros = jnp.zeros_like(dec.v_l1)
+            return zeros, zeros
+        params = self.env.params
+        reward = jax.vmap(jax.vmap(
+            lambda q, c, a, lv, mu2, mu3: subcarrier_reward(
+                q, c, a, power_from_unit(lv, params), mu2, mu3,
+                self.agent.cfg.power_db_cost, params),
+            in_axes=(0, 0, 0, 0, 0, 0)), in_axes=(0, 0, 0, 0, None, None))
+        w = weights
+        r = reward(traj["user_qos"], traj["cap"], dec.assign, dec.power_level,
+                   w.mu2, w.mu3) * self.cfg.reward_scale_first
+        return r - dec.v_l1, r
 
     def _update(self, ts: TrainState, batch: Batch, key: jax.Array, lam: jax.Array):
         cfg, agent, opt = self.cfg, self.agent, self._optimizer()
@@ -246,6 +281,10 @@ class Trainer:
             iteration=ts.iteration + 1,
         )
         beta = traj["beta"]
+        dec, params_net = traj["dec"], self.env.params
+        sc_power = power_from_unit(dec.power_level, params_net)  # (T, B, J) W
+        to_urllc = (dec.assign < params_net.num_urllc).astype(jnp.float32)
+        to_embb = (dec.assign < params_net.num_users).astype(jnp.float32) - to_urllc
         metrics = {
             "iteration": new.iteration,
             "env_steps": new.iteration * self.cfg.steps_per_iteration,
@@ -260,6 +299,8 @@ class Trainer:
             "episode_power_w": last["mean_power_w"],
             "power_w": traj["tx_power"].mean(),
             "bs_power_w": traj["bs_power"].mean(),
+            "urllc_power_w": (sc_power * to_urllc).sum(-1).mean(),
+            "embb_power_w": (sc_power * to_embb).sum(-1).mean(),
             "update_rate": beta.mean(),
             "delivery_ratio": traj["delivered"].sum() / jnp.maximum(beta.sum(), 1.0),
             "qos_ratio": traj["qos"].mean(),
@@ -290,6 +331,7 @@ def make_train(config: TrainConfig | dict) -> Trainer:
     sizes = NetworkSizes(
         base_obs=env.base_obs_size, control=env.control_size, first_obs=env.first_obs_size,
         num_users=env.num_users, num_subcarriers=env.num_subcarriers,
+        channel_features=env.channel_feature_size, num_urllc=env.params.num_urllc,
     )
     return Trainer(cfg=cfg, env=env, agent=CSDACAgent(sizes, cfg.agent))
 

@@ -9,7 +9,8 @@ from jaxcsdac.agents.csdac import AgentConfig, Batch, CSDACAgent
 from jaxcsdac.agents.networks import NetworkSizes
 from jaxcsdac.envs.ofdma import assignment_matrix
 
-SIZES = NetworkSizes(base_obs=6, control=1, first_obs=20, num_users=3, num_subcarriers=4)
+SIZES = NetworkSizes(base_obs=6, control=1, first_obs=22, num_users=3, num_subcarriers=4,
+                     channel_features=3)
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +21,7 @@ def agent():
 def decisions(agent, params, n=512, seed=0):
     k = jax.random.split(jax.random.PRNGKey(seed), 3)
     o0 = jax.random.normal(k[0], (n, 6))
-    o1 = jax.random.normal(k[1], (n, 20))
+    o1 = jax.random.normal(k[1], (n, 22))
     act = jax.jit(jax.vmap(agent.act, in_axes=(None, 0, 0, 0)))
     return o0, o1, act(params, o0, o1, jax.random.split(k[2], n))
 
@@ -52,6 +53,8 @@ def make_batch(agent, params, beta_value=None):
         logp_h1=dec.logp_h1, logp_l1=dec.logp_l1,
         adv0=jax.random.normal(jax.random.PRNGKey(5), (64,)), target0=z,
         adv1=jax.random.normal(jax.random.PRNGKey(6), (64,)), target1=z, target_c=z,
+        adv_l1=jax.random.normal(jax.random.PRNGKey(8), (64, SIZES.num_subcarriers)),
+        target_l1=jnp.zeros((64, SIZES.num_subcarriers)),
         constraint=jnp.abs(jax.random.normal(jax.random.PRNGKey(7), (64,))),
         terminated=z, replay=jnp.ones(64),
     )
@@ -107,11 +110,13 @@ def _check_stability_term_reach(agent):
 def test_unassigned_subcarriers_do_not_count_in_power_log_prob(agent):
     params = agent.init(jax.random.PRNGKey(0))
     o0 = jnp.zeros(6)
-    o1 = jnp.zeros(20)
+    o1 = jnp.zeros(22)
     keys = jax.random.split(jax.random.PRNGKey(3), 256)
     dec = jax.jit(jax.vmap(agent.act, in_axes=(None, None, None, 0)))(params, o0, o1, keys)
-    none = (dec.assign == SIZES.num_users).all(-1)
+    assert dec.logp_l1.shape == (256, SIZES.num_subcarriers)  # one per sub-carrier
+    none = dec.assign == SIZES.num_users
     assert bool(jnp.all(jnp.where(none, dec.logp_l1 == 0.0, True)))
+    assert bool(jnp.any(dec.logp_l1 != 0.0))
 
 
 def test_cost_critic_form_has_no_delta_term_and_fits_its_target(agent):
@@ -133,3 +138,102 @@ def test_cost_critic_form_has_no_delta_term_and_fits_its_target(agent):
     assert float(diag["loss_gamma_c"]) == pytest.approx(want, rel=1e-5)
     assert float(diag["delta"]) == 0.0
     assert any(float(jnp.abs(x).max()) > 0 for x in jax.tree.leaves(g_big["gamma_c"]))
+
+
+def test_subcarrier_features_take_each_subcarriers_own_user():
+    """x_j: onehot of A_j, the gain feature of A_j (per user, or per (user, sub-carrier)
+    pair under fading), beta; zero gain where unassigned or unobserved."""
+    n, j = SIZES.num_users, SIZES.num_subcarriers
+    head = np.zeros(n + j * (n + 1))
+    assign = jnp.array([2, 0, 3, 2], jnp.int32)  # sub-carrier 2 unassigned (N = 3)
+    per_user = CSDACAgent(SIZES, AgentConfig(hidden=(8,)))
+    obs = jnp.asarray(np.concatenate([head, [0.1, 0.2, 0.3], [1.0]]), jnp.float32)
+    x = np.asarray(per_user.subcarrier_features(obs, assign))
+    assert x.shape == (j, n + 3)
+    np.testing.assert_array_equal(x[:, : n + 1].argmax(-1), [2, 0, 3, 2])
+    np.testing.assert_allclose(x[:, n + 1], [0.3, 0.1, 0.0, 0.3])
+    np.testing.assert_array_equal(x[:, n + 2], 1.0)
+    fading = NetworkSizes(base_obs=6, control=1, first_obs=n + j * (n + 1) + n * j,
+                          num_users=n, num_subcarriers=j, channel_features=n * j)
+    gains = np.arange(n * j, dtype=float).reshape(n, j) / 100  # user-major (N, J)
+    obs = jnp.asarray(np.concatenate([head, gains.ravel(), [0.0]]), jnp.float32)
+    x = np.asarray(CSDACAgent(fading, AgentConfig(hidden=(8,))).subcarrier_features(obs, assign))
+    np.testing.assert_allclose(x[:, n + 1], [gains[2, 0], gains[0, 1], 0.0, gains[2, 3]],
+                               rtol=1e-6)
+    np.testing.assert_array_equal(x[:, n + 2], 0.0)
+    blind = NetworkSizes(base_obs=6, control=1, first_obs=n + j * (n + 1), num_users=n,
+                         num_subcarriers=j)
+    obs = jnp.asarray(np.concatenate([head, [1.0]]), jnp.float32)
+    x = np.asarray(CSDACAgent(blind, AgentConfig(hidden=(8,))).subcarrier_features(obs, assign))
+    np.testing.assert_array_equal(x[:, n + 1], 0.0)
+
+
+def test_network_sizes_check_the_first_obs_layout():
+    with pytest.raises(ValueError, match="channel_features"):
+        NetworkSizes(base_obs=6, control=1, first_obs=24, num_users=3, num_subcarriers=4,
+                     channel_features=5)
+    with pytest.raises(ValueError, match="first_obs"):
+        NetworkSizes(base_obs=6, control=1, first_obs=21, num_users=3, num_subcarriers=4,
+                     channel_features=3)
+
+
+@pytest.mark.parametrize("credit", ["subcarrier", "shared"])
+def test_power_policy_learns_from_its_own_advantage_only(credit):
+    """Per-sub-carrier credit: pi_L1's gradient comes from adv_l1, not from R^1's adv1;
+    shared (the paper's): the reverse. V^L1 exists only with per-sub-carrier credit."""
+    for policy in ("subcarrier", "joint"):
+        agent = CSDACAgent(SIZES, AgentConfig(hidden=(16,), power_policy=policy,
+                                              power_advantage=credit))
+        params = agent.init(jax.random.PRNGKey(0))
+        assert ("v_l1" in params) == (credit == "subcarrier")
+        assert set(params) == set(agent.network_names)
+        mb = make_batch(agent, params)
+        grad = jax.jit(jax.grad(lambda p, b, a=agent: a.loss(p, jnp.float32(0.0), b,
+                                                             jax.random.PRNGKey(1))[0]))
+        base = grad(params, mb)["pi_l1"]
+        moved_adv1 = grad(params, mb.replace(adv1=-mb.adv1))["pi_l1"]
+        moved_adv_l1 = grad(params, mb.replace(adv_l1=-mb.adv_l1))["pi_l1"]
+        same = lambda a, b: all(np.array_equal(np.asarray(x), np.asarray(y))  # noqa: E731
+                                for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b),
+                                                strict=True))
+        own, other = ((moved_adv_l1, moved_adv1) if credit == "subcarrier"
+                      else (moved_adv1, moved_adv_l1))
+        assert same(base, other), (policy, credit)
+        assert not same(base, own), (policy, credit)
+
+
+def test_per_subcarrier_surrogate_by_hand():
+    """With per-sub-carrier credit, pi_L1's loss is PPO's clipped objective with one ratio
+    per held sub-carrier, averaged over the held ones, on the normalized adv_l1."""
+    agent = CSDACAgent(SIZES, AgentConfig(hidden=(16,)))
+    params = agent.init(jax.random.PRNGKey(2))
+    mb = make_batch(agent, params)
+    # the behaviour log-probs of another policy, so that ratios differ from 1 and some clip
+    mb = mb.replace(logp_l1=mb.logp_l1 + 0.3 * jax.random.normal(jax.random.PRNGKey(9),
+                                                                   mb.logp_l1.shape))
+    _, diag = agent.loss(params, jnp.float32(0.0), mb, jax.random.PRNGKey(1))
+    from jaxcsdac.agents.csdac import cascade_first_obs
+    mean, log_std = agent.power_distribution(params, cascade_first_obs(mb.obs1, mb.beta),
+                                             mb.assign)
+    mean, log_std, level = (np.asarray(a, np.float64) for a in (mean, log_std,
+                                                                 mb.power_level))
+    held = np.asarray(mb.assign) < SIZES.num_users
+    logp = -0.5 * ((level - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi)
+    ratio = np.exp(logp - np.asarray(mb.logp_l1, np.float64))
+    adv = np.asarray(mb.adv_l1, np.float64)
+    adv = (adv - adv[held].mean()) / (adv[held].std() + 1e-8)
+    obj = np.minimum(ratio * adv, np.clip(ratio, 0.8, 1.2) * adv)
+    assert (np.abs(ratio[held] - 1) > 0.2).any()
+    assert float(diag["loss_pi_l1"]) == pytest.approx(-obj[held].mean(), rel=1e-4)
+
+
+def test_no_subcarrier_for_an_idle_gateway():
+    """mask_idle_urllc: at beta = 0 pi_H1 never gives the URLLC user (index 0) a
+    sub-carrier; at beta = 1 it may, and without the mask it may at either."""
+    for masked in (True, False):
+        agent = CSDACAgent(SIZES, AgentConfig(hidden=(16,), mask_idle_urllc=masked))
+        _, _, dec = decisions(agent, agent.init(jax.random.PRNGKey(0)), n=2048)
+        beta, to_gateway = np.asarray(dec.beta), (np.asarray(dec.assign) == 0).any(-1)
+        assert to_gateway[beta == 1].any()
+        assert to_gateway[beta == 0].any() != masked
+        assert np.isfinite(np.asarray(dec.logp_h1)).all()

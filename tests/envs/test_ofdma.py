@@ -145,3 +145,23 @@ def test_rayleigh_fading_has_unit_mean():
 def test_bad_config(kwargs, key):
     with pytest.raises(ConfigError, match=key):
         NetworkConfig(**kwargs)
+
+
+def test_subcarrier_reward_by_hand():
+    """Each held sub-carrier: mu3 w_n s_n of its user less db_cost per dB above the floor;
+    past the cap the held ones share -mu2; an unassigned one earns 0."""
+    p = NetworkParams.from_config(NetworkConfig(num_embb_users=2, num_subcarriers=4,
+                                                min_power_dbm=-60.0))
+    qos = jnp.array([1.0, 0.0, 1.0])  # URLLC served, eMBB 1 not, eMBB 2 served
+    assign = jnp.array([0, 1, 3, 2], jnp.int32)  # sub-carrier 2 unassigned (N = 3)
+    power = jnp.array([1e-3, 1e-9, 5.0, 1e-7])  # 0 dBm, the floor, unused, -40 dBm
+    r = ofdma.subcarrier_reward(qos, jnp.float32(0), assign, power, jnp.float32(100.0),
+                                jnp.float32(2.0), 0.01, p)
+    want = [2.0 * 10.0 - 0.01 * 60.0, 0.0 - 0.0, 0.0, 2.0 * 1.0 - 0.01 * 20.0]
+    np.testing.assert_allclose(np.asarray(r), want, rtol=1e-5, atol=1e-6)
+    below_floor = ofdma.subcarrier_reward(qos, jnp.float32(0), assign, power * 1e-3,
+                                          jnp.float32(100.0), jnp.float32(2.0), 0.01, p)
+    assert float(below_floor[1]) == 0.0  # no negative dB: the floor costs nothing
+    cap = ofdma.subcarrier_reward(qos, jnp.float32(1), assign, power, jnp.float32(100.0),
+                                  jnp.float32(2.0), 0.01, p)
+    np.testing.assert_allclose(np.asarray(cap), [-100 / 3, -100 / 3, 0.0, -100 / 3], rtol=1e-6)

@@ -69,3 +69,42 @@ def test_metrics_have_the_documented_keys(trainer):
     for key in ("env_steps", "return", "updates_per_episode", "power_w", "violations",
                 "lambda", "delivery_ratio", "qos_ratio", "delta", "loss_gamma_c"):
         assert key in shapes
+
+
+def test_power_credit_is_the_subcarrier_reward_of_each_step(trainer):
+    """pi_L1's per-sub-carrier target: ofdma.subcarrier_reward of each (step, env) of the
+    rollout on the first module's reward scale, recomputed here in a plain loop."""
+    from jaxcsdac.envs.ofdma import power_from_unit, subcarrier_reward
+
+    ts = trainer.init(jax.random.PRNGKey(3))
+    _, traj = jax.jit(trainer._rollout)(ts, jax.random.PRNGKey(4))
+    adv, target = jax.jit(trainer._power_credit)(traj, ts.env_state.weights)
+    dec, p, w = traj["dec"], trainer.env.params, trainer.cfg.weights
+    t_len, n_envs = dec.assign.shape[:2]
+    for t in (0, t_len - 1):
+        for b in range(0, n_envs, 5):
+            r = subcarrier_reward(traj["user_qos"][t, b], traj["cap"][t, b], dec.assign[t, b],
+                                  power_from_unit(dec.power_level[t, b], p), w.mu2, w.mu3,
+                                  trainer.agent.cfg.power_db_cost, p)
+            want = np.asarray(r) * trainer.cfg.reward_scale_first
+            np.testing.assert_allclose(np.asarray(target[t, b]), want, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(np.asarray(adv[t, b]),
+                                       want - np.asarray(dec.v_l1[t, b]), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("scale", [1.0, 10.0])
+def test_power_log_std_steps_at_its_own_rate(scale):
+    """Adam's first step moves every parameter by about its learning rate: pi_L1's
+    log-std by power_std_lr_scale times the common rate, the rest of pi_L1 by the rate."""
+    cfg = resolve_config({**TINY, "power_std_lr_scale": scale, "anneal_lr": False})
+    tr = make_train(cfg)
+    params = tr.agent.init(jax.random.PRNGKey(0))
+    grads = jax.tree.map(jnp.ones_like, params)
+    opt = tr._optimizer()
+    updates, _ = opt.update(grads, opt.init(params), params)
+    lr = cfg.learning_rate
+    step = np.abs(np.asarray(updates["pi_l1"]["params"]["log_std"]))
+    np.testing.assert_allclose(step, scale * lr, rtol=1e-3)
+    dense = jax.tree.leaves({k: v for k, v in updates["pi_l1"]["params"].items()
+                             if k != "log_std"})
+    assert all(np.allclose(np.abs(np.asarray(x)), lr, rtol=1e-3) for x in dense)

@@ -193,3 +193,41 @@ def allocate(gains: jax.Array, beta: jax.Array, params: NetworkParams,
     assign = greedy_assignment(cost, params.num_urllc)
     assign = exchange(cost, assign, params.num_urllc, cfg.max_exchanges)
     return Allocation(assign=assign, power=assigned_power(cost, assign))
+
+
+@struct.dataclass
+class PowerAudit:
+    """One step's power decision beside the allocator's for the same channel and beta.
+
+    reference_power: the allocator's radiated power sum a p (W, its margin included);
+    reference_embb_qos: the share of eMBB users it serves; user_power (N,): the power
+    radiated to each user (W); user_need (N,): the least power that meets each user's rate
+    on the sub-carrier it holds (its cheapest if several; no margin), 0 where the user holds
+    none or needs no service (a URLLC user at beta = 0)."""
+
+    reference_power: jax.Array
+    reference_embb_qos: jax.Array
+    user_power: jax.Array
+    user_need: jax.Array
+
+
+def audit(gains: jax.Array, beta: jax.Array, assign: jax.Array, power: jax.Array,
+          params: NetworkParams, cfg: AllocationConfig = AllocationConfig()) -> PowerAudit:
+    """A policy's downlink decision (assign (J,), power (J,) W) against the minimum-power
+    allocation for the same gains (N, J) and beta. Pure; jit- and vmap-able."""
+    ref = allocate(gains, beta, params, cfg)
+    n = params.num_users
+    held = jax.nn.one_hot(assign, n + 1, dtype=jnp.float32)[:, :n]  # (J, N)
+    ref_held = jax.nn.one_hot(ref.assign, n + 1, dtype=jnp.float32)[:, :n]
+    need = required_snr(params, cfg.bisection_iterations)[:, None] * params.noise_w / gains
+    is_urllc = jnp.arange(n) < params.num_urllc
+    cheapest = jnp.where(held.T > 0, need, jnp.inf).min(-1)  # (N,)
+    needs_service = ~is_urllc | (jnp.asarray(beta) > 0)
+    user_need = jnp.where(jnp.isfinite(cheapest) & needs_service, cheapest, 0.0)
+    num_embb = max(n - params.num_urllc, 1)
+    return PowerAudit(
+        reference_power=ref.power.sum(),
+        reference_embb_qos=jnp.where(is_urllc, 0.0, ref_held.sum(0) > 0).sum() / num_embb,
+        user_power=(held * power[:, None]).sum(0),
+        user_need=user_need,
+    )
