@@ -44,7 +44,8 @@ EVAL_METRICS = ("episode_length", "updates", "delivered_updates", "violations",
 # Per-step sums of the downlink audit (the allocator's minimum beside the policy's power),
 # kept in evaluation only: the per-step allocation is not worth its cost in training.
 AUDIT_FIELDS = ("urllc_energy", "embb_energy", "reference_energy", "embb_qos",
-                "reference_embb_qos")
+                "reference_embb_qos", "urllc_margin_db_sum", "urllc_margin_steps",
+                "embb_margin_db_sum", "embb_margin_steps")
 EVAL_SEED = 12345  # the test episodes' key, the same for every run and grid point
 RECOVERY_SEED = 54321  # the displaced episodes' key: other initial states than the standard
 
@@ -120,7 +121,16 @@ def audit_increments(check, qos: jax.Array, env: ICPSEnv) -> dict:
     eMBB users, the allocator's, and the served share of eMBB users (the policy's and the
     allocator's)."""
     nc = env.params.num_urllc
+    counted = (check.user_need > 0) & (check.user_power > 0)
+    margin = jnp.where(counted, 10.0 * jnp.log10(jnp.where(counted, check.user_power, 1.0)
+                                                 / jnp.where(counted, check.user_need, 1.0)),
+                       0.0)
+    counted = counted.astype(jnp.float32)
     return {
+        "urllc_margin_db_sum": margin[:nc].sum(),
+        "urllc_margin_steps": counted[:nc].sum(),
+        "embb_margin_db_sum": margin[nc:].sum(),
+        "embb_margin_steps": counted[nc:].sum(),
         "urllc_energy": check.user_power[:nc].sum(),
         "embb_energy": check.user_power[nc:].sum(),
         "reference_energy": check.reference_power,
@@ -130,9 +140,12 @@ def audit_increments(check, qos: jax.Array, env: ICPSEnv) -> dict:
 
 
 def audit_summary(sums: dict) -> dict:
-    """Per-episode means of the audit sums."""
+    """Per-episode means of the audit sums, and the margin sums as they are (pooled over
+    episodes by ``summarize``: an episode without updates has no URLLC margin)."""
     n = jnp.maximum(sums["episode_length"], 1.0)
     return {
+        **{k: sums[k] for k in ("urllc_margin_db_sum", "urllc_margin_steps",
+                                "embb_margin_db_sum", "embb_margin_steps")},
         "urllc_power_w": sums["urllc_energy"] / n,
         "embb_power_w": sums["embb_energy"] / n,
         "reference_power_w": sums["reference_energy"] / n,
@@ -213,6 +226,9 @@ def summarize(per_episode: dict, episode_length: int) -> dict:
         # radiated power over the allocator's on the same steps (None: it needs none)
         "power_ratio": (float((per["mean_power_w"] * steps).sum() / reference)
                         if reference > 0 else None),
+        # the mean margin 10 log10(power / need) over the steps where users of each kind
+        # needed service and held a sub-carrier (None: no such step)
+        **{f"{kind}_margin_db": _pooled_margin(per_episode, kind) for kind in ("urllc", "embb")},
         # the latest step of any test episode with C > 0 (None: no violation at all)
         "last_violation_step": _last_violation(per_episode),
         "per_episode": rows,
@@ -276,6 +292,14 @@ def run_recovery(env: ICPSEnv, policy: Policy, episodes: int, weights: Weights,
                               displaced=True)
     per = jax.tree.map(np.asarray, per)
     return recovery_summary(per, env.episode_length), trace
+
+
+def _pooled_margin(per_episode: dict, kind: str) -> float | None:
+    if f"{kind}_margin_steps" not in per_episode:
+        return None
+    steps = float(np.sum(np.asarray(per_episode[f"{kind}_margin_steps"], np.float64)))
+    total = float(np.sum(np.asarray(per_episode[f"{kind}_margin_db_sum"], np.float64)))
+    return total / steps if steps > 0 else None
 
 
 def _last_violation(per_episode: dict) -> int | None:

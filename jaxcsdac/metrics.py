@@ -21,7 +21,8 @@ EPISODE_FIELDS = ("control_return", "base_return", "network_return", "episode_le
 # Per-point test metrics aggregated over seeds in a grid's grid.csv.
 GRID_METRICS = ("updates", "delivered_updates", "mean_power_w", "mean_bs_power_w",
                 "violations", "control_return", "network_return", "qos_ratio",
-                "episode_length")
+                "episode_length", "urllc_power_w", "reference_power_w", "power_ratio",
+                "embb_qos_ratio", "reference_embb_qos_ratio")
 
 
 def episode_increments(state) -> dict:
@@ -83,7 +84,7 @@ def aggregate(point_rows: list[dict]) -> list[dict]:
                "failed_episodes": sum(r["failed_episodes"] for r in rs),
                "diverged_seeds": sum(r["diverged"] is not None for r in rs)}
         for k in GRID_METRICS:
-            vals = np.array([np.nan if r[k] is None else r[k] for r in rs], np.float64)
+            vals = np.array([np.nan if r.get(k) is None else r[k] for r in rs], np.float64)
             row[f"{k}_mean"] = float(vals.mean())
             row[f"{k}_std"] = float(vals.std())
         out.append(row)

@@ -48,7 +48,7 @@ from jaxcsdac.train.run_folder import RunFolder
 
 TABLE_METRICS = ("updates", "delivered_updates", "mean_power_w", "mean_bs_power_w",
                  "violations", "episode_length", "control_return", "network_return",
-                 "qos_ratio")
+                 "qos_ratio", "reference_power_w", "embb_qos_ratio", "reference_embb_qos_ratio")
 # Section IV: the paper's headline numbers (reproduced in kind, not to the digit).
 PAPER = {
     "cartpole": {"csdac_updates": 46, "model_based_updates": 102,
@@ -128,6 +128,7 @@ def _from_seed_rows(rows: list[dict], episodes: int) -> dict:
     out["test_episodes"] = int(episodes * len(rows))
     out["over"] = "training seeds"
     out["final_lambda"] = _stats([r.get("final_lambda") for r in rows])
+    out["power_ratio"] = _stats([r.get("power_ratio") for r in rows])
     out["recovery"] = pool_recovery([r.get("recovery") for r in rows])
     return out
 
@@ -139,9 +140,12 @@ def _from_summary(summaries: list[dict]) -> dict:
         out = {k: {"mean": s["mean"][k], "std": s["std"][k], "n": s["episodes"]}
                for k in TABLE_METRICS}
         out["over"] = "test episodes"
+        # a ratio of sums over the episodes: no spread over episodes to report
+        out["power_ratio"] = {"mean": s.get("power_ratio"), "std": None, "n": 1}
     else:
         out = {k: _stats([s["mean"][k] for s in summaries]) for k in TABLE_METRICS}
         out["over"] = "training seeds"
+        out["power_ratio"] = _stats([s.get("power_ratio") for s in summaries])
     out["failed_episodes"] = int(sum(s["episodes"] - s["full_length_episodes"]
                                      for s in summaries))
     out["test_episodes"] = int(sum(s["episodes"] for s in summaries))
@@ -259,7 +263,18 @@ COLUMNS = (("updates", "updates", "{:.1f}"), ("delivered_updates", "delivered", 
            ("mean_power_w", "radiated power (W)", "{:.3g}"),
            ("mean_bs_power_w", "BS power (W)", "{:.4g}"),
            ("violations", "violations", "{:.1f}"), ("episode_length", "length", "{:.0f}"),
-           ("control_return", "control return", "{:.1f}"), ("qos_ratio", "QoS", "{:.2f}"))
+           ("control_return", "control return", "{:.1f}"), ("qos_ratio", "QoS", "{:.2f}"),
+           ("power_ratio", "power / allocator's", "{:.2f}"))
+
+
+def _cell(stat: dict | None, fmt: str) -> str:
+    """'mean ± std'; 'mean' where there is no spread; '—' where there is no value (a
+    method without the downlink audit, or no power to compare: SAC's entry)."""
+    if not stat or stat.get("mean") is None or not np.isfinite(stat["mean"]):
+        return "—"
+    if stat.get("std") is None:
+        return fmt.format(stat["mean"])
+    return f"{fmt.format(stat['mean'])} ± {fmt.format(stat['std'])}"
 
 
 def _change(reduction: float, fewer: str, more: str) -> str:
@@ -311,8 +326,7 @@ def markdown(results: dict) -> str:
             if name not in res:
                 continue
             e = res[name]
-            cells = [f"{fmt.format(e[k]['mean'])} ± {fmt.format(e[k]['std'])}"
-                     for k, _, fmt in COLUMNS]
+            cells = [_cell(e.get(k), fmt) for k, _, fmt in COLUMNS]
             budget = (f"{e['env_steps_per_seed']:,} steps x {e[COLUMNS[0][0]]['n']} seeds"
                       if "env_steps_per_seed" in e and e["over"] == "training seeds" else
                       f"{e['env_steps_per_seed']:,} steps, 1 seed (± over episodes)"
@@ -333,6 +347,14 @@ def markdown(results: dict) -> str:
                 f"power** and {_change(mg['bs_power_reduction'], 'less', 'more')} BS power "
                 f"(paper: {100 * pp['power_reduction']:.0f}% less downlink power); CSDAC "
                 f"failed episodes: {mg['csdac_failed_episodes']}.")
+            ratio = res["csdac"].get("power_ratio", {}).get("mean")
+            if ratio is not None:
+                lines.append(
+                    f"On its own test steps (its own trigger, the same channels) CSDAC's "
+                    f"downlink radiates **{ratio:.2f}x** the minimum-power allocator's power "
+                    f"(mean over seeds; the model-based design: "
+                    f"{_cell(res['model_based'].get('power_ratio'), '{:.2f}')}x, its margin "
+                    f"for float32 rounding).")
             lines.append("")
         if part == "ant":
             lines.append("Paper: CSDAC about zero violations of the speed constraint; SAC "

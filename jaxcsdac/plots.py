@@ -180,6 +180,45 @@ def pareto_front(grid_rows: list[dict], front: list[dict], path: str) -> None:
     plt.close(fig)
 
 
+def power_qos_front(grid_rows: list[dict], path: str) -> None:
+    """The downlink's trade-off over a grid: the eMBB QoS ratio against the mean radiated
+    power for every weight triple (error bars: std over seeds; colour: the weight that
+    varies most), with the minimum-power allocator's point on the same test steps (the
+    mean of its per-point references) and the front of the points that no other beats in
+    both."""
+    rows = [r for r in grid_rows if np.isfinite(r.get("embb_qos_ratio_mean", np.nan))]
+    if not rows:
+        return
+    varying = [k for k in ("mu2", "mu3", "mu1") if len({r[k] for r in rows}) > 1]
+    colour_key = varying[0] if varying else "mu3"
+    c = np.array([max(r[colour_key], 1e-12) for r in rows])
+    x = np.array([r["mean_power_w_mean"] for r in rows])
+    y = np.array([r["embb_qos_ratio_mean"] for r in rows])
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    ax.errorbar(x, y, xerr=[r["mean_power_w_std"] for r in rows],
+                yerr=[r["embb_qos_ratio_std"] for r in rows], fmt="none", ecolor="0.7",
+                lw=0.8, zorder=1)
+    norm = matplotlib.colors.LogNorm(vmin=c.min(), vmax=max(c.max(), c.min() * 1.0001))
+    sc = ax.scatter(x, y, c=c, cmap="viridis", norm=norm, zorder=2, label="CSDAC")
+    order = np.argsort(x)
+    best = np.maximum.accumulate(y[order])
+    keep = np.r_[True, best[1:] > best[:-1]]
+    ax.step(x[order][keep], best[keep], "k--", where="post", lw=1, zorder=3, label="front")
+    ref_x = np.mean([r["reference_power_w_mean"] for r in rows])
+    ref_y = np.mean([r["reference_embb_qos_ratio_mean"] for r in rows])
+    ax.scatter([ref_x], [ref_y], marker="*", s=160, color="tab:red", zorder=4,
+               label="minimum-power allocator")
+    fig.colorbar(sc, ax=ax, label=colour_key)
+    ax.set_xscale("log")
+    ax.set_xlabel("mean radiated downlink power (W)")
+    ax.set_ylabel("eMBB QoS ratio")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def method_bars(methods: dict[str, dict], keys, path: str) -> None:
     """One panel per metric in ``keys``, one bar (mean, std as error bar) per method;
     methods: {label: {metric: {"mean", "std"}}}."""

@@ -6,8 +6,9 @@ docs' tables come from the command shown beside them, never typed by hand.
 folder's eval.json, a grid run folder's grid.csv, or a benchmark's Markdown file);
 ``python -m jaxcsdac.report compare OUT.png LABEL=RUN_DIR ...`` draws their learning curves
 side by side; ``python -m jaxcsdac.report table PAGE.md NAME LABEL=RUN_DIR ...`` writes one
-row per run (single or grid) into block NAME; ``python -m jaxcsdac.report keys docs/config.md``
-writes the table of config keys.
+row per run (single or grid) into block NAME; ``... power PAGE.md NAME LABEL=RUN_DIR ...`` the
+same with the downlink's columns (power against the allocator's); ``python -m jaxcsdac.report
+keys docs/config.md`` writes the table of config keys.
 """
 
 from __future__ import annotations
@@ -51,6 +52,13 @@ def results_markdown(run_dir: str) -> str:
                  f"**{ev['full_length_episodes']}/{ev['episodes']}**; updates delivered: "
                  f"**{delivered}** (every update delivered in "
                  f"{ev['episodes_all_delivered']}/{ev['episodes']} episodes).")
+    if ev.get("power_ratio") is not None:
+        margins = ", ".join(f"{kind} {ev[key]:.1f} dB" for kind, key in
+                            (("URLLC", "urllc_margin_db"), ("eMBB", "embb_margin_db"))
+                            if ev.get(key) is not None)
+        lines.append(f"Radiated power: **{ev['power_ratio']:.2f}x** the minimum-power "
+                     f"allocator's on the same test steps (mean margin over the least power "
+                     f"that meets each rate: {margins}).")
     if ev.get("recovery"):
         lines.append(format_recovery(ev["recovery"]) + " (the paper's Definition 3).")
     if timing:
@@ -277,6 +285,70 @@ def runs_table_markdown(runs: dict[str, str]) -> str:
     return "\n".join(lines)
 
 
+def power_row(run_dir: str) -> dict:
+    """One run's downlink against the allocator: per training seed (a grid folder's points,
+    or one run's eval.json), the radiated power, the allocator's on the same test steps,
+    their ratio, the URLLC and eMBB margins over need (dB), the share of updates delivered,
+    and the eMBB QoS ratio less the allocator's."""
+    load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
+    folder = RunFolder(run_dir)
+    if os.path.exists(folder.grid_points):
+        seeds = [{**{k: r[k] for k in ("mean_power_w", "reference_power_w", "embb_qos_ratio",
+                                       "reference_embb_qos_ratio", "updates",
+                                       "delivered_updates")},
+                  **{k: r.get(k) for k in ("power_ratio", "urllc_margin_db",
+                                           "embb_margin_db")}}
+                 for r in folder.read_point_rows()]
+    else:
+        ev = folder.read_json(folder.eval)
+        seeds = [{**{k: ev["mean"][k] for k in ("mean_power_w", "reference_power_w",
+                                                 "embb_qos_ratio", "reference_embb_qos_ratio",
+                                                 "updates", "delivered_updates")},
+                  **{k: ev.get(k) for k in ("power_ratio", "urllc_margin_db",
+                                            "embb_margin_db")}}]
+    if any(r["power_ratio"] is None for r in seeds):
+        raise SystemExit(f"error: {run_dir}: evaluated before the downlink audit; "
+                         f"re-run `python -m jaxcsdac.evaluate run_dir={run_dir}`")
+    col = lambda k: [r[k] for r in seeds if r[k] is not None]  # noqa: E731
+    updates = sum(r["updates"] for r in seeds)
+    return {
+        "seeds": len(seeds),
+        **{k: (statistics.fmean(col(k)), statistics.pstdev(col(k))) if col(k) else None
+           for k in ("mean_power_w", "reference_power_w", "power_ratio", "urllc_margin_db",
+                     "embb_margin_db", "updates")},
+        "max_power_ratio": max(col("power_ratio")),
+        "delivered": sum(r["delivered_updates"] for r in seeds) / updates if updates else None,
+        "qos_gap": min(r["embb_qos_ratio"] - r["reference_embb_qos_ratio"] for r in seeds),
+    }
+
+
+def power_table_markdown(runs: dict[str, str]) -> str:
+    """{label: run_dir} -> the downlink table, one row per run (``power_row``)."""
+    lines = ["| run | seeds | radiated power (W) | allocator, same steps (W) | ratio | "
+             "worst seed's ratio | URLLC margin (dB) | eMBB margin (dB) | updates delivered "
+             "| eMBB QoS - allocator's (worst seed) | updates |", "|---" * 11 + "|"]
+
+    def pm(v, fmt):
+        return "—" if v is None else f"{fmt.format(v[0])} ± {fmt.format(v[1])}"
+
+    for label, run_dir in runs.items():
+        r = _read_run(label, run_dir, power_row)
+        delivered = "—" if r["delivered"] is None else f"{100 * r['delivered']:.2f}%"
+        lines.append(
+            f"| {label} | {r['seeds']} | {pm(r['mean_power_w'], '{:.3g}')} | "
+            f"{pm(r['reference_power_w'], '{:.3g}')} | {pm(r['power_ratio'], '{:.2f}')} | "
+            f"{r['max_power_ratio']:.2f} | {pm(r['urllc_margin_db'], '{:.1f}')} | "
+            f"{pm(r['embb_margin_db'], '{:.1f}')} | {delivered} | {r['qos_gap']:+.4f} | "
+            f"{pm(r['updates'], '{:.1f}')} |")
+    lines += ["", "± over training seeds, each the mean of its 50 test episodes. The "
+              "allocator's power is its minimum for each test step's channel and beta (the "
+              "run's own trigger), so the ratio compares the downlink decisions alone; a "
+              "margin is 10 log10(power / the least that meets the user's rate) over the "
+              "steps where the user needed service and held a sub-carrier; updates "
+              "delivered: of all update steps, summed over seeds."]
+    return "\n".join(lines)
+
+
 def replace_block(text: str, name: str, body: str) -> str:
     begin, end = f"<!-- BEGIN results:{name} -->", f"<!-- END results:{name} -->"
     if begin not in text or end not in text:
@@ -306,12 +378,16 @@ def main(argv: list[str]) -> int:
     if argv and argv[0] == "table" and len(argv) >= 4:
         write_block(argv[1], argv[2], runs_table_markdown(labelled_runs(argv[3:])))
         return 0
+    if argv and argv[0] == "power" and len(argv) >= 4:
+        write_block(argv[1], argv[2], power_table_markdown(labelled_runs(argv[3:])))
+        return 0
     if argv and argv[0] == "keys" and len(argv) == 2:
         write_block(argv[1], "config-keys", config_keys_markdown())
         return 0
     if len(argv) != 3:
         print("usage: python -m jaxcsdac.report PAGE.md NAME RUN_DIR | keys docs/config.md | "
-              "compare OUT.png LABEL=RUN_DIR ... | table PAGE.md NAME LABEL=RUN_DIR ...",
+              "compare OUT.png LABEL=RUN_DIR ... | table PAGE.md NAME LABEL=RUN_DIR ... | "
+              "power PAGE.md NAME LABEL=RUN_DIR ...",
               file=sys.stderr)
         return 2
     page, name, source = argv

@@ -79,7 +79,9 @@ def point_row(point: GridPoint, index: int, per: dict, rows: list[dict],
            "diverged": divergence(rows),
            "final_return": rows[-1]["return"] if rows else None,
            "final_lambda": rows[-1]["lambda"] if rows else None,
-           "last_violation_step": summary["last_violation_step"]}
+           "last_violation_step": summary["last_violation_step"],
+           **{k: summary[k] for k in ("delivery_ratio", "power_ratio", "urllc_margin_db",
+                                      "embb_margin_db")}}
     for k in EVAL_METRICS:
         v = summary["mean"][k]
         row[k] = v if math.isfinite(v) else None
@@ -107,6 +109,7 @@ def write_outputs(folder: RunFolder, point_rows: list[dict]) -> dict:
     write_csv(folder.grid_csv, rows)
     write_csv(folder.pareto_csv, front)
     plots.pareto_front(rows, front, folder.figure("pareto_front.png"))
+    plots.power_qos_front(rows, folder.figure("power_qos_front.png"))
     return {"grid": rows, "pareto": front}
 
 
