@@ -106,9 +106,11 @@ def figure_home(page: str) -> tuple[str, str]:
     return os.path.join(here, "docs"), "docs/"
 
 
-def grid_markdown(run_dir: str, page: str) -> str:
+def grid_markdown(run_dir: str, page: str, name: str = "grid") -> str:
     """A grid run's table (mean ± std over seeds per weight triple, Pareto-optimal rows in
-    bold) and its front figure, copied where ``page`` keeps its figures."""
+    bold) and its front figure, copied where ``page`` keeps its figures as
+    ``NAME_pareto_front.png``; for a grid whose points were tested with the downlink audit,
+    also the downlink's table and its power-QoS front (``NAME_power_qos_front.png``)."""
     folder = RunFolder(run_dir)
     with open(folder.grid_csv) as f:
         rows = list(csv.DictReader(f))
@@ -143,9 +145,37 @@ def grid_markdown(run_dir: str, page: str) -> str:
     docs, link = figure_home(page)
     fig = folder.figure("pareto_front.png", create=False)
     if os.path.isdir(docs) and os.path.exists(fig):
-        shutil.copy(fig, os.path.join(docs, "grid_pareto_front.png"))
-        lines += ["", f"![Pareto front of the grid]({link}grid_pareto_front.png)"]
+        shutil.copy(fig, os.path.join(docs, f"{name}_pareto_front.png"))
+        lines += ["", f"![Pareto front of the grid]({link}{name}_pareto_front.png)"]
+    if all(_finite(r.get("power_ratio_mean")) for r in rows):
+        lines += ["", *_grid_power_lines(rows, pm)]
+        fig = folder.figure("power_qos_front.png", create=False)
+        if os.path.isdir(docs) and os.path.exists(fig):
+            shutil.copy(fig, os.path.join(docs, f"{name}_power_qos_front.png"))
+            lines += ["", f"![power-QoS front of the grid]({link}{name}_power_qos_front.png)"]
     return "\n".join(lines)
+
+
+def _finite(v) -> bool:
+    try:
+        return v is not None and float(v) == float(v) and abs(float(v)) != float("inf")
+    except (TypeError, ValueError):
+        return False
+
+
+def _grid_power_lines(rows: list[dict], pm) -> list[str]:
+    """The downlink per weight triple: radiated power, the allocator's on the same test
+    steps and their ratio, the eMBB QoS ratio beside the allocator's, delivered updates."""
+    lines = ["| mu1 | mu2 | mu3 | radiated power (W) | allocator, same steps (W) | ratio | "
+             "eMBB QoS | allocator's eMBB QoS | delivered / updates |", "|---" * 9 + "|"]
+    for r in rows:
+        delivered = float(r["delivered_updates_mean"]) / max(float(r["updates_mean"]), 1e-12)
+        lines.append(f"| {float(r['mu1']):.3g} | {float(r['mu2']):.3g} | {float(r['mu3']):.3g}"
+                     f" | {pm(r, 'mean_power_w', '{:.3g}')} | "
+                     f"{pm(r, 'reference_power_w', '{:.3g}')} | {pm(r, 'power_ratio', '{:.2f}')}"
+                     f" | {pm(r, 'embb_qos_ratio', '{:.4f}')} | "
+                     f"{pm(r, 'reference_embb_qos_ratio', '{:.4f}')} | {delivered:.4f} |")
+    return lines
 
 
 # Keys that say where and how a run ran, not what it trained: left out of "overrides".
@@ -395,7 +425,7 @@ def main(argv: list[str]) -> int:
         with open(source) as f:
             body = f.read().strip()
     elif os.path.exists(RunFolder(source).grid_csv):
-        body = grid_markdown(source, page)
+        body = grid_markdown(source, page, name)
     else:
         body = results_markdown(source)
     write_block(page, name, body)
