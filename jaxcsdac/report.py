@@ -358,11 +358,14 @@ def power_table_markdown(runs: dict[str, str]) -> str:
              "worst seed's ratio | URLLC margin (dB) | eMBB margin (dB) | updates delivered "
              "| eMBB QoS - allocator's (worst seed) | updates |", "|---" * 11 + "|"]
 
-    def pm(v, fmt):
-        return "—" if v is None else f"{fmt.format(v[0])} ± {fmt.format(v[1])}"
-
     for label, run_dir in runs.items():
         r = _read_run(label, run_dir, power_row)
+
+        def pm(v, fmt, one=r["seeds"] == 1):  # one seed: no spread over seeds to show
+            if v is None:
+                return "—"
+            return fmt.format(v[0]) if one else f"{fmt.format(v[0])} ± {fmt.format(v[1])}"
+
         delivered = "—" if r["delivered"] is None else f"{100 * r['delivered']:.2f}%"
         lines.append(
             f"| {label} | {r['seeds']} | {pm(r['mean_power_w'], '{:.3g}')} | "
@@ -370,7 +373,8 @@ def power_table_markdown(runs: dict[str, str]) -> str:
             f"{r['max_power_ratio']:.2f} | {pm(r['urllc_margin_db'], '{:.1f}')} | "
             f"{pm(r['embb_margin_db'], '{:.1f}')} | {delivered} | {r['qos_gap']:+.4f} | "
             f"{pm(r['updates'], '{:.1f}')} |")
-    lines += ["", "± over training seeds, each the mean of its 50 test episodes. The "
+    lines += ["", "± over training seeds, each the mean of its 50 test episodes (none for a "
+              "single run). The "
               "allocator's power is its minimum for each test step's channel and beta (the "
               "run's own trigger), so the ratio compares the downlink decisions alone; a "
               "margin is 10 log10(power / the least that meets the user's rate) over the "
