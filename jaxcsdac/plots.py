@@ -189,7 +189,7 @@ def power_qos_front(grid_rows: list[dict], path: str) -> None:
     rows = [r for r in grid_rows if np.isfinite(r.get("embb_qos_ratio_mean", np.nan))]
     if not rows:
         return
-    varying = [k for k in ("mu2", "mu3", "mu1") if len({r[k] for r in rows}) > 1]
+    varying = [k for k in ("mu3", "mu2", "mu1") if len({r[k] for r in rows}) > 1]
     colour_key = varying[0] if varying else "mu3"
     c = np.array([max(r[colour_key], 1e-12) for r in rows])
     x = np.array([r["mean_power_w_mean"] for r in rows])
@@ -200,6 +200,12 @@ def power_qos_front(grid_rows: list[dict], path: str) -> None:
                 lw=0.8, zorder=1)
     norm = matplotlib.colors.LogNorm(vmin=c.min(), vmax=max(c.max(), c.min() * 1.0001))
     sc = ax.scatter(x, y, c=c, cmap="viridis", norm=norm, zorder=2, label="CSDAC")
+    labels: dict[tuple, list[str]] = {}  # points that coincide (mu2 below the cap) share one
+    for r, xi, yi in zip(rows, x, y, strict=True):
+        labels.setdefault((xi, yi), []).append(" ".join(f"{k}={r[k]:g}" for k in varying))
+    for (xi, yi), names in labels.items():
+        ax.annotate("; ".join(names), (xi, yi), fontsize=6, xytext=(4, -8),
+                    textcoords="offset points")
     order = np.argsort(x)
     best = np.maximum.accumulate(y[order])
     keep = np.r_[True, best[1:] > best[:-1]]

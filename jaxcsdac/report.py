@@ -22,6 +22,7 @@ import shutil
 import statistics
 import sys
 
+from jaxcsdac import plots
 from jaxcsdac.agents.csdac import AgentConfig
 from jaxcsdac.config import INT32_MAX, INT32_MIN, ConfigError, describe_field, field_specs
 from jaxcsdac.envs import env_configs, plant_config_class
@@ -29,7 +30,6 @@ from jaxcsdac.envs.icps import ICPSConfig
 from jaxcsdac.envs.ofdma import NetworkConfig
 from jaxcsdac.evaluate import EVAL_METRICS, format_recovery, pool_recovery
 from jaxcsdac.metrics import weight_key
-from jaxcsdac.plots import compare_curves
 from jaxcsdac.train.config import TrainConfig
 from jaxcsdac.train.grid import point_metrics
 from jaxcsdac.train.records import read_metrics
@@ -149,11 +149,19 @@ def grid_markdown(run_dir: str, page: str, name: str = "grid") -> str:
         lines += ["", f"![Pareto front of the grid]({link}{name}_pareto_front.png)"]
     if all(_finite(r.get("power_ratio_mean")) for r in rows):
         lines += ["", *_grid_power_lines(rows, pm)]
-        fig = folder.figure("power_qos_front.png", create=False)
-        if os.path.isdir(docs) and os.path.exists(fig):
-            shutil.copy(fig, os.path.join(docs, f"{name}_power_qos_front.png"))
+        if os.path.isdir(docs):  # drawn from grid.csv, as the run's own figure is
+            numeric = [{k: _number(v) for k, v in r.items()} for r in rows]
+            plots.power_qos_front(numeric, os.path.join(docs, f"{name}_power_qos_front.png"))
             lines += ["", f"![power-QoS front of the grid]({link}{name}_power_qos_front.png)"]
     return "\n".join(lines)
+
+
+def _number(v):
+    """A grid.csv cell as a float where it is one."""
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return v
 
 
 def _finite(v) -> bool:
@@ -330,6 +338,9 @@ def power_row(run_dir: str) -> dict:
                                            "embb_margin_db")}}
                  for r in folder.read_point_rows()]
     else:
+        if not os.path.exists(folder.eval):
+            raise SystemExit(f"error: {run_dir}: no eval.json and no grid points yet (a run "
+                             "still training, or one killed before its evaluation)")
         ev = folder.read_json(folder.eval)
         seeds = [{**{k: ev["mean"][k] for k in ("mean_power_w", "reference_power_w",
                                                  "embb_qos_ratio", "reference_embb_qos_ratio",
@@ -407,7 +418,7 @@ def main(argv: list[str]) -> int:
         for label, run_dir in runs.items():
             for sub, rows in _read_run(label, run_dir, run_curves).items():
                 curves[f"{label} {sub}".strip()] = rows
-        compare_curves(curves, argv[1])
+        plots.compare_curves(curves, argv[1])
         return 0
     if argv and argv[0] == "table" and len(argv) >= 4:
         write_block(argv[1], argv[2], runs_table_markdown(labelled_runs(argv[3:])))

@@ -151,3 +151,32 @@ def test_results_markdown_adds_the_recovery_line_when_tested(tmp_path):
     md = results_markdown(str(tmp_path))
     assert "UUB recovery from displaced starts: 3/4 recovered (recovery steps: max 61, " \
            "mean 30.5); 1 failed" in md
+
+
+def test_power_table_pools_seeds_and_refuses_an_unaudited_run(tmp_path, capsys):
+    """``report power``: per seed ratio mean ± std and the worst seed's, updates delivered
+    summed over seeds, the eMBB QoS gap of the worst seed; a run evaluated before the audit
+    is one line naming the command that fixes it."""
+    from jaxcsdac.report import power_row
+
+    def seed(ratio, qos, ref, updates, delivered):
+        return {"power_ratio": ratio, "embb_qos_ratio": qos, "reference_embb_qos_ratio": ref,
+                "updates": updates, "delivered_updates": delivered, "mean_power_w": ratio,
+                "reference_power_w": 1.0, "urllc_margin_db": 2.0 * ratio,
+                "embb_margin_db": None, "failed_episodes": 0}
+
+    grid = grid_folder(tmp_path / "g", {}, [seed(1.5, 0.98, 0.98, 40.0, 40.0),
+                                            seed(2.5, 0.97, 0.98, 60.0, 59.0)])
+    r = power_row(grid)
+    assert r["seeds"] == 2 and r["power_ratio"] == (2.0, 0.5) and r["max_power_ratio"] == 2.5
+    assert r["delivered"] == pytest.approx(99.0 / 100.0)
+    assert r["qos_gap"] == pytest.approx(-0.01) and r["embb_margin_db"] is None
+    assert r["urllc_margin_db"] == (4.0, 1.0)
+    page = tmp_path / "p.md"
+    page.write_text("<!-- BEGIN results:pw -->\n<!-- END results:pw -->\n")
+    assert main(["power", str(page), "pw", f"g={grid}"]) == 0
+    text = page.read_text()
+    assert "| g | 2 | " in text and "| 2.00 ± 0.50 | 2.50 |" in text and "99.00%" in text
+    old = single_run(tmp_path / "old", {}, [300], 0.0)  # an eval.json without the audit
+    with pytest.raises(SystemExit, match="evaluated before the downlink audit"):
+        power_row(old)

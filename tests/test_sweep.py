@@ -42,6 +42,15 @@ def test_grid_run_files(one_device_grid):
     assert all(r["recovery"]["episodes"] == 3 for r in one)
     table = format_grid_table(out["grid"], out["pareto"], out["run_dir"])
     assert len(table.splitlines()) == 2 + 2
+    # every point audited: the downlink's front and, in the report's block, its table
+    assert os.path.exists(os.path.join(out["run_dir"], "figures", "power_qos_front.png"))
+    assert all(r["power_ratio"] > 0 and r["delivery_ratio"] is not None for r in one)
+    from jaxcsdac.report import grid_markdown
+    docs = os.path.join(os.path.dirname(out["run_dir"]), "docs")
+    os.makedirs(docs, exist_ok=True)
+    block = grid_markdown(out["run_dir"], os.path.join(docs, "page.md"), "g")
+    assert "allocator, same steps (W)" in block and "g_power_qos_front.png" in block
+    assert os.path.exists(os.path.join(docs, "g_power_qos_front.png"))
 
 
 @pytest.mark.timeout(900)
