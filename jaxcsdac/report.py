@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import platform
 import shutil
@@ -165,10 +166,8 @@ def _number(v):
 
 
 def _finite(v) -> bool:
-    try:
-        return v is not None and float(v) == float(v) and abs(float(v)) != float("inf")
-    except (TypeError, ValueError):
-        return False
+    number = _number(v)
+    return isinstance(number, float) and math.isfinite(number)
 
 
 def _grid_power_lines(rows: list[dict], pm) -> list[str]:
@@ -323,6 +322,13 @@ def runs_table_markdown(runs: dict[str, str]) -> str:
     return "\n".join(lines)
 
 
+# A seed's downlink: per-episode means (eval.json's "mean", a grid row's own keys), and
+# the summary's pooled values (None where the run predates them).
+_POWER_MEANS = ("mean_power_w", "reference_power_w", "embb_qos_ratio",
+                "reference_embb_qos_ratio", "updates", "delivered_updates")
+_POWER_SUMMARY = ("power_ratio", "urllc_margin_db", "embb_margin_db")
+
+
 def power_row(run_dir: str) -> dict:
     """One run's downlink against the allocator: per training seed (a grid folder's points,
     or one run's eval.json), the radiated power, the allocator's on the same test steps,
@@ -331,22 +337,15 @@ def power_row(run_dir: str) -> dict:
     load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
     folder = RunFolder(run_dir)
     if os.path.exists(folder.grid_points):
-        seeds = [{**{k: r[k] for k in ("mean_power_w", "reference_power_w", "embb_qos_ratio",
-                                       "reference_embb_qos_ratio", "updates",
-                                       "delivered_updates")},
-                  **{k: r.get(k) for k in ("power_ratio", "urllc_margin_db",
-                                           "embb_margin_db")}}
+        seeds = [{**{k: r[k] for k in _POWER_MEANS}, **{k: r.get(k) for k in _POWER_SUMMARY}}
                  for r in folder.read_point_rows()]
     else:
         if not os.path.exists(folder.eval):
             raise SystemExit(f"error: {run_dir}: no eval.json and no grid points yet (a run "
                              "still training, or one killed before its evaluation)")
         ev = folder.read_json(folder.eval)
-        seeds = [{**{k: ev["mean"][k] for k in ("mean_power_w", "reference_power_w",
-                                                 "embb_qos_ratio", "reference_embb_qos_ratio",
-                                                 "updates", "delivered_updates")},
-                  **{k: ev.get(k) for k in ("power_ratio", "urllc_margin_db",
-                                            "embb_margin_db")}}]
+        seeds = [{**{k: ev["mean"][k] for k in _POWER_MEANS},
+                  **{k: ev.get(k) for k in _POWER_SUMMARY}}]
     if any(r["power_ratio"] is None for r in seeds):
         raise SystemExit(f"error: {run_dir}: evaluated before the downlink audit; "
                          f"re-run `python -m jaxcsdac.evaluate run_dir={run_dir}`")
