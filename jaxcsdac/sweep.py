@@ -23,6 +23,7 @@ from jax.sharding import Mesh
 from tqdm import tqdm
 
 from jaxcsdac import plots
+from jaxcsdac.config import ConfigError
 from jaxcsdac.evaluate import (
     EVAL_METRICS,
     EVAL_SEED,
@@ -34,6 +35,7 @@ from jaxcsdac.evaluate import (
     summarize,
 )
 from jaxcsdac.metrics import aggregate, pareto_rows, weight_key
+from jaxcsdac.train import processes
 from jaxcsdac.train.config import TrainConfig
 from jaxcsdac.train.grid import (
     GridConfig,
@@ -102,15 +104,21 @@ def write_csv(path: str, rows: list[dict]) -> None:
     os.replace(path + ".tmp", path)
 
 
+def summarize_points(point_rows: list[dict]) -> dict:
+    """{"grid": mean and std over seeds per weight triple, "pareto": its front}."""
+    rows = aggregate(point_rows)
+    return {"grid": rows, "pareto": pareto_rows(rows)}
+
+
 def write_outputs(folder: RunFolder, point_rows: list[dict]) -> dict:
     """grid.csv, pareto.csv and the front's figure from the evaluated points."""
-    rows = aggregate(point_rows)
-    front = pareto_rows(rows)
+    out = summarize_points(point_rows)
+    rows, front = out["grid"], out["pareto"]
     write_csv(folder.grid_csv, rows)
     write_csv(folder.pareto_csv, front)
     plots.pareto_front(rows, front, folder.figure("pareto_front.png"))
     plots.power_qos_front(rows, folder.figure("power_qos_front.png"))
-    return {"grid": rows, "pareto": front}
+    return out
 
 
 def grid_run(cfg: TrainConfig, grid: GridConfig,
@@ -123,23 +131,44 @@ def grid_run(cfg: TrainConfig, grid: GridConfig,
     iterations report progress and checkpoint the stacked state; a resumed grid skips
     evaluated batches and restores the interrupted one. ``progress_fn`` gets {"points",
     "iteration", "sps", "rows"} after each chunk (an exception there stops the grid as a kill
-    would)."""
+    would).
+
+    In a group of processes (``jaxcsdac.train.processes``) every process calls this with
+    the same config and run_dir (checked first): the mesh spans all their devices, each
+    trains its slots, every process returns the same result, and process 0 alone writes
+    the folder (orbax writes each process's shards of the checkpoints)."""
     t_start = time.perf_counter()
     points = grid_points(cfg, grid)
     mesh = grid_mesh(grid.devices)
     ndev = mesh.devices.size
     batch = batch_layout(len(points), grid, ndev)
-    folder = prepare_run_folder(cfg)
-    check_grid_resume(folder, grid, cfg.resume)
+    group = jax.process_count()
+    if group > 1:
+        if not cfg.run_dir:
+            raise ConfigError("run_dir: a grid over several processes needs run_dir= (the "
+                              "same folder, shared by every process)")
+        # every process trains the same grid into the same folder (process 0's is the one)
+        flat = {k: v for k, v in cfg.to_flat().items() if k != "progress"}
+        processes.check_same("config", {**flat, **{f"grid.{k}": v for k, v in
+                                                   grid.to_flat().items() if k != "devices"}})
+
+    def prepare() -> tuple[str, list[dict]]:
+        folder = prepare_run_folder(cfg)
+        check_grid_resume(folder, grid, cfg.resume)
+        folder.save_config(cfg)
+        return folder.path, folder.read_point_rows() if cfg.resume else []
+
+    path, done_rows = processes.on_writer(prepare)  # checked and written by process 0 alone
+    folder = RunFolder(path)
+    writer = processes.is_writer()
     trainer = make_train(cfg)
-    folder.save_config(cfg)
     programs = GridPrograms(trainer, mesh)
     evaluate = evaluation_program(trainer, mesh, cfg.eval_episodes)
-    done_rows = folder.read_point_rows() if cfg.resume else []
     done = {r["point"] for r in done_rows}
     per_point = cfg.num_iterations * cfg.steps_per_iteration
     bar = tqdm(total=len(points) * per_point, unit="step", unit_scale=True,
-               dynamic_ncols=True, disable=not cfg.progress, initial=len(done) * per_point)
+               dynamic_ncols=True, disable=not (cfg.progress and writer),
+               initial=len(done) * per_point)
     try:
         for b0 in range(0, len(points), batch):
             idx = list(range(b0, min(b0 + batch, len(points))))
@@ -162,20 +191,23 @@ def grid_run(cfg: TrainConfig, grid: GridConfig,
 
             ts, weights, history = train_batch(programs, cfg, padded, idx,
                                                folder.batch(b0 // batch), on_chunk)
-            per = jax.tree.map(np.asarray, evaluate(ts, weights))
+            per = processes.gather(evaluate(ts, weights))
             rows = [point_row(padded[slot], i, jax.tree.map(lambda v, s=slot: v[s], per),
                               history[slot], trainer.env.episode_length)
                     for slot, i in enumerate(idx)]
-            folder.append_point_rows(rows)
+            if writer:
+                folder.append_point_rows(rows)
             done_rows += rows
     finally:
         bar.close()
     done_rows = sorted({r["point"]: r for r in done_rows}.values(), key=lambda r: r["point"])
-    out = write_outputs(folder, done_rows)
+    out = write_outputs(folder, done_rows) if writer else summarize_points(done_rows)
     wall = time.perf_counter() - t_start
-    folder.write_json(folder.timing, {
-        "grid_run_wall_s": wall, "points": len(points), "batch_size": batch, "devices": ndev,
-        "backend": jax.default_backend(), "resumed": bool(cfg.resume)})
+    if writer:
+        folder.write_json(folder.timing, {
+            "grid_run_wall_s": wall, "points": len(points), "batch_size": batch,
+            "devices": ndev, "processes": group, "backend": jax.default_backend(),
+            "resumed": bool(cfg.resume)})
     return {"run_dir": folder.path, "points": done_rows, **out, "wall_s": wall}
 
 

@@ -36,9 +36,23 @@ def _flat(tree: Any) -> dict[str, Any]:
 
 def _unflat(flat: dict[str, Any], like: Any) -> Any:
     paths, treedef = jax.tree_util.tree_flatten_with_path(like)
-    leaves = [flat[jax.tree_util.keystr(p)] if x.size > 0 else jnp.zeros(x.shape, x.dtype)
+    leaves = [flat[jax.tree_util.keystr(p)] if x.size > 0
+              else x if isinstance(x, jax.Array) else jnp.zeros(x.shape, x.dtype)
               for p, x in paths]
     return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def _restore_target(x: Any) -> jax.ShapeDtypeStruct:
+    """Where a leaf is restored: the sharding of ``x`` (a live array, e.g. the grid's
+    stacked state over several processes), or this process's first device for an abstract
+    leaf without one (orbax would take the saved topology, which another process count
+    does not have)."""
+    s = ocp.utils.to_shape_dtype_struct(x)
+    if getattr(s, "sharding", None) is None:
+        s = jax.ShapeDtypeStruct(s.shape, s.dtype,
+                                 sharding=jax.sharding.SingleDeviceSharding(
+                                     jax.local_devices()[0]))
+    return s
 
 
 class Checkpoints:
@@ -83,7 +97,7 @@ class Checkpoints:
         steps = self.steps()
         if not steps:
             raise CheckpointError(f"resume: no checkpoint in {self.directory}")
-        target = _flat(jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state))
+        target = _flat(jax.tree.map(_restore_target, abstract_state))
         for step in reversed(steps):
             try:
                 out = self.manager.restore(

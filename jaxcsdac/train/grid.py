@@ -6,7 +6,8 @@ This module is the training half: the points, the sharded programs, and the trai
 batch into its run folder through the shared host loop. Evaluating the points, grid.csv and
 the Pareto front are ``jaxcsdac.sweep``'s. On CPU, host devices come from
 ``--xla_force_host_platform_device_count`` (``grid.devices=N`` sets it before JAX starts; by
-default one per core).
+default one per core). The mesh may span several processes (``train.processes``): each
+trains the slots its devices hold, and process 0 writes the folder.
 """
 
 from __future__ import annotations
@@ -25,21 +26,33 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxcsdac.config import ConfigError, check_positive_int, check_type, split_overrides
 from jaxcsdac.envs import Weights
+from jaxcsdac.train import processes
 from jaxcsdac.train.checkpoint import Checkpoints
 from jaxcsdac.train.config import TrainConfig
 from jaxcsdac.train.host_loop import host_loop, run_chunks
 from jaxcsdac.train.loop import Trainer, TrainState, make_train
+from jaxcsdac.train.processes import Membership
 from jaxcsdac.train.records import MetricsLog, metrics_rows, read_metrics
 from jaxcsdac.train.run_folder import RunFolder
 
 GRID_AXIS = "grid"
+# The keys that place a process in its group: not part of grid.yaml, free to change on resume.
+PROCESS_KEYS = ("processes", "process_id", "coordinator", "join_timeout_s")
 
 
 @dataclasses.dataclass(frozen=True)
 class GridConfig:
     """mu1/mu2/mu3: the values of each weight (empty: the train config's single value);
     seeds: training seeds per weight triple (``seed``, ``seed + 1``, ...); batch_size: grid
-    points per vmapped program (0: all at once); devices: devices to shard over (0: all)."""
+    points per vmapped program (0: all at once); devices: devices per process to shard over
+    (0: all).
+
+    Several processes (``jaxcsdac.train.processes``): processes=N > 1 alone starts N
+    processes on this machine (``train.launch``); with process_id=I and coordinator=HOST:PORT
+    this process is member I of a group of N started by hand or by a cluster's launcher;
+    processes=0 takes N, I and the coordinator from a cluster launcher's environment (SLURM,
+    Open MPI: JAX's own detection). join_timeout_s: how long the processes wait for each
+    other at the start."""
 
     mu1: tuple[float, ...] = ()
     mu2: tuple[float, ...] = ()
@@ -47,6 +60,10 @@ class GridConfig:
     seeds: int = 1
     batch_size: int = 0
     devices: int = 0
+    processes: int = 1
+    process_id: int = -1
+    coordinator: str = ""
+    join_timeout_s: int = 300
 
     def __post_init__(self):
         for name in ("mu1", "mu2", "mu3"):
@@ -62,6 +79,43 @@ class GridConfig:
         check_positive_int("grid.seeds", self.seeds)
         check_positive_int("grid.batch_size", self.batch_size, minimum=0)
         check_positive_int("grid.devices", self.devices, minimum=0)
+        self._check_processes()
+
+    def _check_processes(self) -> None:
+        check_positive_int("grid.processes", self.processes, minimum=0)
+        check_positive_int("grid.process_id", self.process_id, minimum=-1)
+        check_type("grid.coordinator", self.coordinator, str)
+        check_positive_int("grid.join_timeout_s", self.join_timeout_s)
+        if self.coordinator:
+            processes.parse_address(self.coordinator)
+        n, pid = self.processes, self.process_id
+        if n == 1 and (pid >= 0 or self.coordinator):
+            raise ConfigError("grid.process_id and grid.coordinator: set only with "
+                              "grid.processes > 1 (or 0: from a cluster launcher)")
+        if n > 1 and pid >= n:
+            raise ConfigError(f"grid.process_id: {pid} is not in 0..{n - 1}")
+        if n > 1 and pid >= 0 and not self.coordinator:
+            raise ConfigError(f"grid.coordinator: process {pid} of a group of {n} needs "
+                              "the HOST:PORT of process 0")
+        if n > 1 and self.coordinator and pid < 0:
+            raise ConfigError(f"grid.process_id: needed with grid.coordinator (0..{n - 1})")
+
+    @property
+    def launches_locally(self) -> bool:
+        """True for ``grid.processes=N`` alone: start N processes on this machine."""
+        return self.processes > 1 and self.process_id < 0 and not self.coordinator
+
+    @property
+    def in_group(self) -> bool:
+        """True when this process is one member of a group (not a launcher, not alone)."""
+        return self.processes != 1 and not self.launches_locally
+
+    def membership(self) -> Membership:
+        """This member's place in its group (a cluster launcher's when processes=0)."""
+        if self.processes == 0:
+            return processes.cluster_membership(self.coordinator, self.process_id,
+                                                self.join_timeout_s)
+        return Membership(self.coordinator, self.processes, self.process_id)
 
     @classmethod
     def from_flat(cls, flat: dict) -> GridConfig:
@@ -77,8 +131,9 @@ class GridConfig:
         return cls(**kwargs)
 
     def to_flat(self) -> dict:
+        """The grid's definition (grid.yaml): every key but the process group's."""
         return {k: list(v) if isinstance(v, tuple) else v
-                for k, v in dataclasses.asdict(self).items()}
+                for k, v in dataclasses.asdict(self).items() if k not in PROCESS_KEYS}
 
 
 def split_grid_overrides(overrides: dict) -> tuple[dict, dict | None]:
@@ -108,12 +163,19 @@ def grid_points(cfg: TrainConfig, grid: GridConfig) -> list[GridPoint]:
 
 # --- the vectorized program ---
 def grid_mesh(devices: int = 0) -> Mesh:
-    available = jax.devices()
-    n = len(available) if devices == 0 else devices
-    if n > len(available):
-        raise ConfigError(f"grid.devices: {n} requested, {len(available)} visible "
+    """The 1-D grid mesh: ``devices`` of each process's devices (0: all; the fewest any
+    process has), process by process, so that slot order follows process order."""
+    by_process: dict[int, list] = {}
+    for d in jax.devices():
+        by_process.setdefault(d.process_index, []).append(d)
+    fewest = min(len(v) for v in by_process.values())
+    n = fewest if devices == 0 else devices
+    if n > fewest:
+        per = " per process" if len(by_process) > 1 else ""
+        raise ConfigError(f"grid.devices: {n} requested, {fewest} visible{per} "
                           f"({jax.default_backend()})")
-    return Mesh(np.array(available[:n]), (GRID_AXIS,))
+    return Mesh(np.array([d for p in sorted(by_process) for d in by_process[p][:n]]),
+                (GRID_AXIS,))
 
 
 def sharded(fn: Callable, mesh: Mesh) -> Callable:
@@ -125,12 +187,13 @@ def sharded(fn: Callable, mesh: Mesh) -> Callable:
 
 
 def point_inputs(points: Sequence[GridPoint], mesh: Mesh):
-    """(keys (G, 2), Weights of (G,) leaves), placed on the mesh."""
+    """(keys (G, 2), Weights of (G,) leaves), placed on the mesh (each process its own
+    devices' slots)."""
     sharding = NamedSharding(mesh, PartitionSpec(GRID_AXIS))
-    keys = jnp.stack([jax.random.PRNGKey(p.seed) for p in points])
+    keys = np.stack([np.asarray(jax.random.PRNGKey(p.seed)) for p in points])
     w = Weights.create([p.mu1 for p in points], [p.mu2 for p in points],
                        [p.mu3 for p in points])
-    return jax.device_put((keys, w), sharding)
+    return jax.tree.map(lambda x: processes.global_array(np.asarray(x), sharding), (keys, w))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -160,8 +223,8 @@ def train_grid_batch(programs: GridPrograms, points: Sequence[GridPoint],
     parts = []
     for state, m, _, _ in run_chunks(programs.run, ts, 0, total, chunk or total):
         ts = state
-        parts.append(m)
-    metrics = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *parts)
+        parts.append(processes.gather(m))
+    metrics = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
     return ts, metrics, weights
 
 
@@ -196,10 +259,15 @@ def train_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint
                 on_chunk: Callable[[int, float, list[dict]], None] | None = None):
     """Trains one (padded) batch into ``folder`` (metrics of every slot, checkpoints of the
     stacked state), resuming from its latest checkpoint. ``on_chunk(steps, sps, last_rows)``
-    after each chunk. Returns (stacked final TrainState, Weights, per-slot metrics rows)."""
+    after each chunk. Returns (stacked final TrainState, Weights, per-slot metrics rows).
+
+    Across processes every one calls this: each trains its slots, every chunk's metrics are
+    gathered to all (so every process holds the same rows), orbax writes each process's
+    shards of the checkpoints, and process 0 alone writes the metrics log."""
     keys, weights = point_inputs(points, programs.mesh)
     ts = programs.init(keys, weights)
     ckpt = Checkpoints(folder.checkpoints, keep=cfg.keep_checkpoints)
+    writer = processes.is_writer()
     log = MetricsLog(folder.path, tensorboard=False)  # rows of every slot, "slot" field
     step = 0
     if ckpt.steps():
@@ -207,12 +275,15 @@ def train_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint
         ts = jax.device_put(restored, NamedSharding(programs.mesh, PartitionSpec(GRID_AXIS)))
         if on_chunk is not None:
             on_chunk(len(idx) * step * cfg.steps_per_iteration, math.nan, [])
-    log.truncate(step)  # rows past the restored state (or a killed first chunk's) go
+    if writer:
+        log.truncate(step)  # rows past the restored state (or a killed first chunk's) go
+    processes.barrier(f"{folder.path}: log truncated")
     history: list[list[dict]] = [[] for _ in points]
     for r in read_metrics(folder.path) if os.path.exists(log.path) else []:
         history[r["slot"]].append(r)
 
     def record(metrics, n, dt):
+        metrics = processes.gather(metrics)
         sps = len(points) * n * cfg.steps_per_iteration / dt
         new = []
         for slot in range(len(points)):
@@ -221,10 +292,11 @@ def train_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint
                 r.update(slot=slot, point=idx[min(slot, len(idx) - 1)], grid_sps=sps)
             history[slot] += rows
             new += rows
-        log.write(new)
+        if writer:
+            log.write(new)
         return sps
 
-    done = int(np.asarray(ts.iteration)[0])
+    done = int(processes.first_local(ts.iteration)[0])
     try:
         for state, sps, n in host_loop(programs.run, ts, done, cfg.num_iterations,
                                        cfg.log_every, ckpt, cfg.checkpoint_every, record):
@@ -238,12 +310,14 @@ def train_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint
     return ts, weights, history
 
 
-def default_host_devices(grid: GridConfig) -> int:
-    """Host devices for a CPU grid when ``grid.devices=0``: one per core, but no more than a
-    batch has points (measured: 2 host devices beat 1 on this 2-core CPU, 1.28x at 256 envs
-    per point and 1.50x at 32; benchmarks/grid_speedup.py)."""
+def default_host_devices(grid: GridConfig, local_processes: int = 1) -> int:
+    """Host devices per process for a CPU grid when ``grid.devices=0``: one per core (the
+    cores shared by the ``local_processes`` started on this machine), but no more than a
+    process has points of a batch (measured: 2 host devices beat 1 on this 2-core CPU, 1.28x
+    at 256 envs per point and 1.50x at 32; benchmarks/grid_speedup.py)."""
     n = max(len(grid.mu1), 1) * max(len(grid.mu2), 1) * max(len(grid.mu3), 1) * grid.seeds
-    return max(1, min(os.cpu_count() or 1, grid.batch_size or n, n))
+    per_process = math.ceil(min(grid.batch_size or n, n) / max(grid.processes, 1))
+    return max(1, min((os.cpu_count() or 1) // local_processes, per_process))
 
 
 def request_host_devices(devices: int) -> None:

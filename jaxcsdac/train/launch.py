@@ -1,0 +1,136 @@
+"""``grid.processes=N`` on one machine: the grid command started N times on localhost, as
+the members 0..N-1 of one group (``jaxcsdac.train.processes``), so that the multi-process
+path runs, and is tested, without a cluster.
+
+Process 0's output is the command's; the others' stderr is kept, and shown only if one of
+them fails. When any member fails or is killed, the rest are stopped (JAX's runtime would
+stop them too, but only after its heartbeat timeout), and the command says so in one line;
+the run folder keeps every finished batch and checkpoint for ``resume=true``.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+
+# the member's own keys, set here for each process
+MEMBER_KEYS = ("run_dir", "grid.process_id", "grid.coordinator", "grid.devices")
+STOP_GRACE_S = 10.0
+
+
+def free_port() -> int:
+    """A TCP port free on localhost now (the coordinator's)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def member_argv(argv: Sequence[str], process_id: int, coordinator: str, run_dir: str,
+                devices: int) -> list[str]:
+    """The command line of member ``process_id``: the launcher's own, with the member's
+    keys set (any the user gave are replaced)."""
+    kept = [a for a in argv if a.split("=", 1)[0] not in MEMBER_KEYS]
+    return [*kept, f"run_dir={run_dir}", f"grid.process_id={process_id}",
+            f"grid.coordinator={coordinator}", f"grid.devices={devices}"]
+
+
+def member_env(environ: dict[str, str]) -> dict[str, str]:
+    """The members' environment: XLA_FLAGS without a host device count (``grid.devices``
+    sets each member's)."""
+    flags = " ".join(f for f in environ.get("XLA_FLAGS", "").split()
+                     if "host_platform_device_count" not in f)
+    return {**environ, "XLA_FLAGS": flags}
+
+
+def _keep_tail(stream, tail: collections.deque) -> None:
+    for line in iter(stream.readline, ""):
+        tail.append(line.rstrip("\n"))
+    stream.close()
+
+
+def _stop(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + STOP_GRACE_S
+    for p in procs:
+        try:
+            p.wait(max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _describe(code: int) -> str:
+    if code < 0:
+        try:
+            return f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"was killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+def launch_local(argv: Sequence[str], num_processes: int, run_dir: str, devices: int) -> int:
+    """Runs the grid command ``argv`` as ``num_processes`` members on localhost, each with
+    ``devices`` host devices; returns the command's exit code (0 when every member
+    finished, else the first failing member's: 2 for a configuration error, 1 otherwise)."""
+    coordinator = f"127.0.0.1:{free_port()}"
+    env = member_env(dict(os.environ))
+    procs: list[subprocess.Popen] = []
+    tails: list[collections.deque] = []
+    previous = signal.signal(signal.SIGTERM, _terminated)
+    try:
+        for i in range(num_processes):
+            cmd = [sys.executable, "-m", "jaxcsdac.train",
+                   *member_argv(argv, i, coordinator, run_dir, devices)]
+            quiet = i > 0  # one table and one progress bar: process 0's
+            p = subprocess.Popen(cmd, env=env, text=True,
+                                 stdout=subprocess.DEVNULL if quiet else None,
+                                 stderr=subprocess.PIPE if quiet else None)
+            tail: collections.deque = collections.deque(maxlen=40)
+            if quiet:
+                threading.Thread(target=_keep_tail, args=(p.stderr, tail), daemon=True).start()
+            procs.append(p)
+            tails.append(tail)
+        while True:
+            codes = [p.poll() for p in procs]
+            failed = [i for i, c in enumerate(codes) if c not in (None, 0)]
+            if failed:  # one killed by a signal first: its peers fail after it
+                return _report(procs, tails, min(failed, key=lambda i: (codes[i] >= 0, i)),
+                               run_dir)
+            if all(c == 0 for c in codes):
+                return 0
+            time.sleep(0.2)
+    finally:
+        _stop(procs)
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _terminated(signum, frame):
+    raise SystemExit(128 + signum)  # the finally above stops the members
+
+
+def _report(procs: list[subprocess.Popen], tails: list[collections.deque], first: int,
+            run_dir: str) -> int:
+    code = procs[first].returncode
+    _stop(procs)
+    time.sleep(0.1)  # the reader threads take the last lines
+    own = [line for line in tails[first] if line.startswith("error: ")]
+    if code == 2:  # a configuration error: every member says the same line; say it once
+        if first > 0 and own:
+            print(own[-1], file=sys.stderr)
+        return 2
+    why = f": {own[-1][len('error: '):]}" if own else ""
+    print(f"error: grid process {first} of {len(procs)} {_describe(code)}{why}; the others "
+          f"were stopped; resume with resume=true run_dir={run_dir}", file=sys.stderr)
+    return 1
+
+
+__all__ = ["free_port", "launch_local", "member_argv", "member_env"]
