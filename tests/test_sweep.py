@@ -1,10 +1,14 @@
 """A grid run folder: its files, a kill and a resume that loses and repeats no point, and the
-same grid sharded over two host devices (a fresh process) giving the same points."""
+same grid sharded over two host devices (a fresh process), or trained by two processes
+(grid.processes=2), giving the same points; one of the two processes killed mid-grid, then
+resumed, loses and repeats no point."""
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -88,3 +92,74 @@ def test_two_host_devices_give_the_same_points(one_device_grid, tmp_path):
         assert (a["mu1"], a["seed"]) == (b["mu1"], b["seed"])
         for k in ("updates", "mean_power_w", "control_return", "episode_length"):
             np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-6, err_msg=k)
+
+
+# --- the same grid as 2 processes on this machine (grid.processes=2) ---
+def grid_command(run_dir, *extra):
+    args = [f"{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in TINY.items()]
+    return [sys.executable, "-m", "jaxcsdac.train", *args, f"run_dir={run_dir}",
+            "grid.mu1=[0.1,1.0]", "grid.seeds=2", "grid.batch_size=2", "grid.processes=2",
+            *extra]
+
+
+@pytest.fixture(scope="module")
+def two_process_grid(tmp_path_factory):
+    run_dir = str(tmp_path_factory.mktemp("grid") / "two-processes")
+    res = subprocess.run(grid_command(run_dir), capture_output=True, text=True, timeout=800)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return run_dir, res
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_two_processes_give_the_same_points(one_device_grid, two_process_grid):
+    out, _ = one_device_grid
+    two, res = two_process_grid
+    with open(os.path.join(two, "timing.json")) as f:
+        timing = json.load(f)
+    assert (timing["processes"], timing["devices"]) == (2, 2)
+    assert res.stdout.count("Pareto-optimal") == 1  # one table: process 0's
+    rows = point_rows(two)
+    assert [r["point"] for r in rows] == [0, 1, 2, 3]  # every point once
+    for a, b in zip(point_rows(out["run_dir"]), rows, strict=True):
+        assert (a["mu1"], a["seed"]) == (b["mu1"], b["seed"])
+        for k in ("updates", "mean_power_w", "control_return", "episode_length"):
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-6, err_msg=k)
+
+
+def member_pid(launcher: subprocess.Popen, process_id: int) -> int:
+    """The pid of the launcher's member ``process_id`` (from /proc)."""
+    task = f"/proc/{launcher.pid}/task"
+    for tid in os.listdir(task):
+        with open(f"{task}/{tid}/children") as f:
+            for pid in f.read().split():
+                with open(f"/proc/{pid}/cmdline") as c:
+                    if f"grid.process_id={process_id}" in c.read().split("\0"):
+                        return int(pid)
+    raise LookupError(process_id)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+def test_a_killed_process_then_resume_loses_and_repeats_no_point(two_process_grid, tmp_path):
+    two, _ = two_process_grid
+    run_dir = str(tmp_path / "killed")
+    # a checkpoint after every iteration, so that the kill falls inside the second batch
+    cmd = grid_command(run_dir, "log_every=1")
+    launcher = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True)
+    mid_batch = os.path.join(run_dir, "batches", "0001", "checkpoints", "1")
+    while not os.path.isdir(mid_batch) and launcher.poll() is None:
+        time.sleep(0.02)
+    os.kill(member_pid(launcher, 1), signal.SIGKILL)
+    _, err = launcher.communicate(timeout=300)
+    errors = [line for line in err.splitlines() if line.startswith("error: grid process 1")]
+    assert launcher.returncode == 1 and errors, err[-3000:]
+    assert errors[-1].startswith("error: grid process 1 of 2 was killed by SIGKILL; the others "
+                                 "were stopped; resume with resume=true")
+    assert [r["point"] for r in point_rows(run_dir)] == [0, 1]  # the first batch only
+    res = subprocess.run([*cmd, "resume=true"], capture_output=True, text=True, timeout=800)
+    assert res.returncode == 0, res.stderr[-3000:]
+    # the second batch restored from its checkpoint across both processes; chunking never
+    # changes the numbers, so the rows equal the uninterrupted run's exactly
+    assert point_rows(run_dir) == point_rows(two)

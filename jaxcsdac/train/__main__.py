@@ -74,7 +74,8 @@ def grid_main(overrides: dict, grid_flat: dict, argv: list[str]) -> int:
     if writer:
         print(f"training a {cfg.env} grid of {n} points: {cfg.num_iterations} iterations x "
               f"{cfg.num_envs} envs x {cfg.unroll_length} steps each", file=sys.stderr)
-    out = grid_run(cfg, grid)
+    with processes.group_errors():
+        out = grid_run(cfg, grid)
     if writer:
         print(format_grid_table(out["grid"], out["pareto"], out["run_dir"]))
     return 0

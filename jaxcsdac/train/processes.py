@@ -27,7 +27,7 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
-from jaxcsdac.config import ConfigError
+from jaxcsdac.config import ConfigError, RunError
 
 WRITER = 0  # the process that writes the run folder
 
@@ -175,6 +175,23 @@ def join(group: Membership, timeout_s: int) -> None:
                                initialization_timeout=int(timeout_s))
 
 
+class GroupBrokeOff(RunError):
+    """Another process of the group stopped (killed, or failed) while this one waited."""
+
+
+@contextlib.contextmanager
+def group_errors():
+    """A runtime error of JAX's collectives inside a group (a peer gone) as one line."""
+    try:
+        yield
+    except jax.errors.JaxRuntimeError as e:
+        if jax.process_count() == 1:
+            raise
+        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        raise GroupBrokeOff(f"grid process {jax.process_index()}: the group broke off, "
+                            f"another process stopped ({first})") from None
+
+
 # --- inside a group: who writes, what is shared ---
 def is_writer() -> bool:
     return jax.process_index() == WRITER
@@ -209,18 +226,27 @@ def on_writer(fn: Callable[[], Any]) -> Any:
     return result
 
 
-def check_same(name: str, flat: dict) -> None:
-    """Raises on every process, with one line naming the first process and key that differ
-    from process 0's, unless every process passes the same ``flat`` mapping."""
-    every = allgather_json(flat)
+def first_difference(every: list[dict]) -> tuple[int, str] | None:
+    """(process, key) of the first mapping of ``every`` (one per process) that differs from
+    process 0's, at its first differing key in sorted order; None if all agree."""
     for pid, other in enumerate(every):
         diff = sorted(k for k in set(every[WRITER]) | set(other)
                       if every[WRITER].get(k) != other.get(k))
         if diff:
-            k = diff[0]
-            raise ConfigError(f"grid.processes: process {pid}'s {name} differs from process "
-                              f"0's at {k} ({other.get(k)!r} there, "
-                              f"{every[WRITER].get(k)!r} on process 0)")
+            return pid, diff[0]
+    return None
+
+
+def check_same(name: str, flat: dict) -> None:
+    """Raises on every process, with one line naming the first process and key that differ
+    from process 0's, unless every process passes the same ``flat`` mapping."""
+    every = allgather_json(flat)
+    found = first_difference(every)
+    if found is not None:
+        pid, k = found
+        raise ConfigError(f"grid.processes: process {pid}'s {name} differs from process "
+                          f"0's at {k} ({every[pid].get(k)!r} there, "
+                          f"{every[WRITER].get(k)!r} on process 0)")
 
 
 def barrier(name: str) -> None:
@@ -248,6 +274,6 @@ def first_local(x: jax.Array) -> np.ndarray:
     return np.asarray(x.addressable_shards[0].data)
 
 
-__all__ = ["Membership", "allgather_json", "barrier", "check_same", "cluster_membership",
-           "first_local", "gather", "global_array", "is_writer", "join",
-           "on_writer", "parse_address", "rendezvous"]
+__all__ = ["GroupBrokeOff", "Membership", "allgather_json", "barrier", "check_same",
+           "cluster_membership", "first_difference", "first_local", "gather", "global_array",
+           "group_errors", "is_writer", "join", "on_writer", "parse_address", "rendezvous"]

@@ -69,8 +69,22 @@ def test_grid_batch_equals_single_runs():
     (["grid.mu1=logspace(0,100,3)"], "positive"),
     (["grid.mu1=[1,2]", "grid.devices=64"], "grid.devices"),
     (["grid.mu1=[1,2]", "num_envs=0"], "num_envs"),
+    (["grid.processes=-1"], "grid.processes"),
+    (["grid.processes=two"], "grid.processes"),
+    (["grid.processes=2", "grid.process_id=2", "grid.coordinator=h:1"], "0..1"),
+    (["grid.processes=2", "grid.process_id=1"], "grid.coordinator"),
+    (["grid.processes=2", "grid.coordinator=h:1"], "grid.process_id: needed"),
+    (["grid.processes=2", "grid.process_id=0", "grid.coordinator=nohost"], "HOST:PORT"),
+    (["grid.processes=2", "grid.process_id=0", "grid.coordinator=h:70000"], "HOST:PORT"),
+    (["grid.process_id=0"], "grid.processes > 1"),
+    (["grid.processes=2", "grid.join_timeout_s=0"], "grid.join_timeout_s"),
+    (["grid.processes=2", "grid.process_id=-2", "grid.coordinator=h:1"], "grid.process_id"),
+    (["grid.processes=2", "num_envs=0"], "num_envs"),  # the launcher checks before starting
 ])
 def test_bad_grid_input_is_one_line(argv, needle, capsys, tmp_path, monkeypatch):
+    # JAX's backend is up first, as after any earlier test: grid.devices=64 cannot start 64
+    # host devices then (run alone, this module would otherwise train a 64-device grid)
+    jax.devices()
     monkeypatch.setenv("XLA_FLAGS", "")  # grid.devices edits it; restored afterwards
     code = run_cli(train_main, ["env=cartpole", f"run_dir={tmp_path / 'r'}", *argv])
     err = capsys.readouterr().err.strip().splitlines()
