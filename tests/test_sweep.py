@@ -95,11 +95,11 @@ def test_two_host_devices_give_the_same_points(one_device_grid, tmp_path):
 
 
 # --- the same grid as 2 processes on this machine (grid.processes=2) ---
-def grid_command(run_dir, *extra):
-    args = [f"{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in TINY.items()]
+def grid_command(run_dir, **train):
+    args = [f"{k}={json.dumps(v) if isinstance(v, list) else v}"
+            for k, v in {**TINY, **train}.items()]
     return [sys.executable, "-m", "jaxcsdac.train", *args, f"run_dir={run_dir}",
-            "grid.mu1=[0.1,1.0]", "grid.seeds=2", "grid.batch_size=2", "grid.processes=2",
-            *extra]
+            "grid.mu1=[0.1,1.0]", "grid.seeds=2", "grid.batch_size=2", "grid.processes=2"]
 
 
 @pytest.fixture(scope="module")
@@ -145,11 +145,12 @@ def test_a_killed_process_then_resume_loses_and_repeats_no_point(two_process_gri
     two, _ = two_process_grid
     run_dir = str(tmp_path / "killed")
     # a checkpoint after every iteration, so that the kill falls inside the second batch
-    cmd = grid_command(run_dir, "log_every=1")
+    cmd = grid_command(run_dir, log_every=1)
     launcher = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 text=True)
     mid_batch = os.path.join(run_dir, "batches", "0001", "checkpoints", "1")
-    while not os.path.isdir(mid_batch) and launcher.poll() is None:
+    while not os.path.isdir(mid_batch):
+        assert launcher.poll() is None, launcher.stderr.read()[-3000:]
         time.sleep(0.02)
     os.kill(member_pid(launcher, 1), signal.SIGKILL)
     _, err = launcher.communicate(timeout=300)
