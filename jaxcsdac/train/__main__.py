@@ -10,6 +10,7 @@ reward weights x seeds instead, as one vmapped program (``jaxcsdac.sweep``);
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 import time
 
@@ -74,8 +75,15 @@ def grid_main(overrides: dict, grid_flat: dict, argv: list[str]) -> int:
     if writer:
         print(f"training a {cfg.env} grid of {n} points: {cfg.num_iterations} iterations x "
               f"{cfg.num_envs} envs x {cfg.unroll_length} steps each", file=sys.stderr)
-    with processes.group_errors():
-        out = grid_run(cfg, grid)
+    try:
+        with processes.group_errors():
+            out = grid_run(cfg, grid)
+    except processes.GroupBrokeOff as e:
+        # JAX's client would wait at its shutdown barrier for the process that is gone and
+        # abort with a stack trace after its heartbeat timeout; the checkpoints are on disk
+        print(f"error: {e}; resume with resume=true run_dir={cfg.run_dir}", file=sys.stderr,
+              flush=True)
+        os._exit(e.exit_code)
     if writer:
         print(format_grid_table(out["grid"], out["pareto"], out["run_dir"]))
     return 0

@@ -179,13 +179,20 @@ class GroupBrokeOff(RunError):
     """Another process of the group stopped (killed, or failed) while this one waited."""
 
 
+def _lost_peer(e: BaseException) -> bool:
+    """A collective that failed because a peer is gone: a runtime error of JAX's, or gloo's
+    (raised as a plain ValueError)."""
+    return isinstance(e, jax.errors.JaxRuntimeError) or (
+        isinstance(e, ValueError) and not isinstance(e, ConfigError) and "Gloo" in str(e))
+
+
 @contextlib.contextmanager
 def group_errors():
-    """A runtime error of JAX's collectives inside a group (a peer gone) as one line."""
+    """A collective's failure inside a group (a peer gone) as one line, ``GroupBrokeOff``."""
     try:
         yield
-    except jax.errors.JaxRuntimeError as e:
-        if jax.process_count() == 1:
+    except (jax.errors.JaxRuntimeError, ValueError) as e:
+        if jax.process_count() == 1 or not _lost_peer(e):
             raise
         first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
         raise GroupBrokeOff(f"grid process {jax.process_index()}: the group broke off, "
