@@ -3,9 +3,9 @@ the members 0..N-1 of one group (``jaxcsdac.train.processes``), so that the mult
 path runs, and is tested, without a cluster.
 
 Process 0's output is the command's; the others' stderr is kept, and shown only if one of
-them fails. When any member fails or is killed, the rest are stopped (JAX's runtime would
-stop them too, but only after its heartbeat timeout), and the command says so in one line;
-the run folder keeps every finished batch and checkpoint for ``resume=true``.
+them fails. Each member runs on its own share of the cores (``core_sets``). When any member
+fails or is killed, the rest are stopped at once, and the command says so in one line; the
+run folder keeps every finished batch and checkpoint for ``resume=true``.
 """
 
 from __future__ import annotations
@@ -39,6 +39,19 @@ def member_argv(argv: Sequence[str], process_id: int, coordinator: str, run_dir:
     kept = [a for a in argv if a.split("=", 1)[0] not in MEMBER_KEYS]
     return [*kept, f"run_dir={run_dir}", f"grid.process_id={process_id}",
             f"grid.coordinator={coordinator}", f"grid.devices={devices}"]
+
+
+def core_sets(num_processes: int, cores: Sequence[int]) -> list[set[int] | None]:
+    """The cores each member may run on: disjoint shares of this process's ``cores`` (core
+    j to member j mod N) when there are at least as many as members, else None (all shared).
+    Measured on this 2-core CPU: 2 members pinned to a core each train 1.19x faster than
+    unpinned, whose two XLA thread pools of 2 threads each fight over the cores
+    (benchmarks/grid_processes.py)."""
+    cores = sorted(cores)
+    if len(cores) < num_processes:
+        return [None] * num_processes
+    return [{c for j, c in enumerate(cores) if j % num_processes == i}
+            for i in range(num_processes)]
 
 
 def member_env(environ: dict[str, str]) -> dict[str, str]:
@@ -87,18 +100,18 @@ def launch_local(argv: Sequence[str], num_processes: int, run_dir: str, devices:
     tails: list[collections.deque] = []
     previous = signal.signal(signal.SIGTERM, _terminated)
     try:
+        shares = core_sets(num_processes, os.sched_getaffinity(0))
         for i in range(num_processes):
             cmd = [sys.executable, "-m", "jaxcsdac.train",
                    *member_argv(argv, i, coordinator, run_dir, devices)]
             quiet = i > 0  # one table and one progress bar: process 0's
-            p = subprocess.Popen(cmd, env=env, text=True,
-                                 stdout=subprocess.DEVNULL if quiet else None,
-                                 stderr=subprocess.PIPE if quiet else None)
-            tail: collections.deque = collections.deque(maxlen=40)
-            if quiet:
-                threading.Thread(target=_keep_tail, args=(p.stderr, tail), daemon=True).start()
-            procs.append(p)
-            tails.append(tail)
+            pin = None if shares[i] is None else (lambda m=shares[i]: os.sched_setaffinity(0, m))
+            procs.append(subprocess.Popen(cmd, env=env, text=True, preexec_fn=pin,
+                                          stdout=subprocess.DEVNULL if quiet else None,
+                                          stderr=subprocess.PIPE if quiet else None))
+            tails.append(collections.deque(maxlen=40))
+        for p, tail in zip(procs[1:], tails[1:], strict=True):  # after every fork
+            threading.Thread(target=_keep_tail, args=(p.stderr, tail), daemon=True).start()
         while True:
             codes = [p.poll() for p in procs]
             failed = [i for i, c in enumerate(codes) if c not in (None, 0)]
@@ -133,4 +146,4 @@ def _report(procs: list[subprocess.Popen], tails: list[collections.deque], first
     return 1
 
 
-__all__ = ["free_port", "launch_local", "member_argv", "member_env"]
+__all__ = ["core_sets", "free_port", "launch_local", "member_argv", "member_env"]

@@ -51,3 +51,9 @@ def test_a_member_error_is_one_line_from_the_launcher(tmp_path):
     assert out.returncode == 2, out.stderr
     assert len(errors) == 1 and "already holds a grid; pass resume=true" in errors[0], errors
     assert "Traceback" not in out.stderr
+
+
+def test_core_sets_share_the_cores_out():
+    assert launch.core_sets(2, [0, 1]) == [{0}, {1}]
+    assert launch.core_sets(2, [0, 1, 2, 5]) == [{0, 2}, {1, 5}]
+    assert launch.core_sets(3, [0, 1]) == [None, None, None]  # fewer cores: all shared
