@@ -125,6 +125,10 @@ def test_two_processes_give_the_same_points(one_device_grid, two_process_grid):
         assert (a["mu1"], a["seed"]) == (b["mu1"], b["seed"])
         for k in ("updates", "mean_power_w", "control_return", "episode_length"):
             np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    # the checkpoints both processes wrote, read back by this one process
+    from jaxcsdac.train.grid import load_grid_point
+    _, ts, step = load_grid_point(two, 3)
+    assert step == 4 and int(ts.iteration) == 4
 
 
 def member_pid(launcher: subprocess.Popen, process_id: int) -> int:

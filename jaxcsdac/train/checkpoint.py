@@ -8,6 +8,10 @@ corrupted files, say from a disk that lost unsynced data) is reported and the pr
 tried; when the resumed run reaches that step again, the unreadable folder is kept aside as
 ``N.unreadable`` and the step is written anew (tests/train/test_checkpoint.py).
 Nothing here unpickles: arrays go through tensorstore, metadata through JSON.
+
+A grid's stacked state over several processes is saved by all of them, each writing its own
+devices' shards (orbax meets the others at a barrier), and restored onto the live state's
+sharding, so any process count, or one process, can read it back.
 """
 
 from __future__ import annotations

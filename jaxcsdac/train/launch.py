@@ -44,9 +44,9 @@ def member_argv(argv: Sequence[str], process_id: int, coordinator: str, run_dir:
 def core_sets(num_processes: int, cores: Sequence[int]) -> list[set[int] | None]:
     """The cores each member may run on: disjoint shares of this process's ``cores`` (core
     j to member j mod N) when there are at least as many as members, else None (all shared).
-    On this 2-core CPU pinned members train as fast as members sharing both cores (1.01x,
-    benchmarks/grid_processes.py); pinned, N members do not run N thread pools sized to
-    every core."""
+    On this 2-core CPU pinned members trained 1.01x and 1.27x as fast as members sharing
+    both cores, in two runs of benchmarks/grid_processes.py; pinned, N members do not run N
+    thread pools sized to every core."""
     cores = sorted(cores)
     if len(cores) < num_processes:
         return [None] * num_processes

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import os
 import socket
 import time
 from collections.abc import Callable
@@ -58,10 +59,14 @@ def parse_address(address: str, key: str = "grid.coordinator") -> tuple[str, int
 
 def cluster_membership(coordinator: str, process_id: int, timeout_s: int) -> Membership:
     """The group a cluster launcher started this process in (SLURM, Open MPI, ...), as
-    ``jax.distributed.initialize`` detects it when called without arguments; an explicit
-    ``coordinator`` or ``process_id`` (>= 0) wins over the detected one."""
+    ``jax.distributed.initialize`` detects it when called without arguments (and its
+    ``JAX_COORDINATOR_ADDRESS`` and ``JAX_COORDINATOR_PORT``); an explicit ``coordinator``
+    or ``process_id`` (>= 0) wins over the detected one."""
     from jax._src.clusters import ClusterEnv  # the detection jax.distributed uses itself
 
+    coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS", "")
+    if coordinator:
+        parse_address(coordinator)
     address, count, pid, _ = ClusterEnv.auto_detect_unset_distributed_params(
         coordinator or None, None, process_id if process_id >= 0 else None, None, None,
         timeout_s)

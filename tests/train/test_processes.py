@@ -111,7 +111,7 @@ def test_helpers_in_one_process():
 
 def test_a_slurm_job_is_detected(monkeypatch):
     for k in list(os.environ):
-        if k.startswith(("SLURM_", "OMPI_", "PMI_")):
+        if k.startswith(("SLURM_", "OMPI_", "PMI_", "JAX_COORDINATOR")):
             monkeypatch.delenv(k)
     with pytest.raises(ConfigError, match="no cluster launcher's environment"):
         processes.cluster_membership("", -1, 5)
@@ -123,6 +123,8 @@ def test_a_slurm_job_is_detected(monkeypatch):
     # JAX's port for job 4097: 4097 mod 4096 + 61440
     assert processes.cluster_membership("", -1, 5) == Membership("node003:61441", 4, 2)
     assert processes.cluster_membership("head:1234", -1, 5).coordinator == "head:1234"
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "head:99")
+    assert processes.cluster_membership("", -1, 5).coordinator == "head:99"
 
 
 def members(tmp_path, extra: list[list[str]], timeout_s: int = 60):
