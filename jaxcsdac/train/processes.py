@@ -26,6 +26,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from jax._src.clusters import ClusterEnv  # the cluster detection jax.distributed uses itself
 from jax.experimental import multihost_utils
 
 from jaxcsdac.config import ConfigError, RunError
@@ -62,8 +63,6 @@ def cluster_membership(coordinator: str, process_id: int, timeout_s: int) -> Mem
     ``jax.distributed.initialize`` detects it when called without arguments (and its
     ``JAX_COORDINATOR_ADDRESS`` and ``JAX_COORDINATOR_PORT``); an explicit ``coordinator``
     or ``process_id`` (>= 0) wins over the detected one."""
-    from jax._src.clusters import ClusterEnv  # the detection jax.distributed uses itself
-
     coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS", "")
     if coordinator:
         parse_address(coordinator)
