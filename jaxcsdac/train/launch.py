@@ -110,14 +110,19 @@ def launch_local(argv: Sequence[str], num_processes: int, run_dir: str, devices:
                                           stdout=subprocess.DEVNULL if quiet else None,
                                           stderr=subprocess.PIPE if quiet else None))
             tails.append(collections.deque(maxlen=40))
-        for p, tail in zip(procs[1:], tails[1:], strict=True):  # after every fork
-            threading.Thread(target=_keep_tail, args=(p.stderr, tail), daemon=True).start()
+        readers = [threading.Thread(target=_keep_tail, args=(p.stderr, tail), daemon=True)
+                   for p, tail in zip(procs[1:], tails[1:], strict=True)]
+        for r in readers:  # after every fork
+            r.start()
         while True:
             codes = [p.poll() for p in procs]
             failed = [i for i, c in enumerate(codes) if c not in (None, 0)]
             if failed:  # one killed by a signal first: its peers fail after it
-                return _report(procs, tails, min(failed, key=lambda i: (codes[i] >= 0, i)),
-                               run_dir)
+                first = min(failed, key=lambda i: (codes[i] >= 0, i))
+                _stop(procs)
+                if first > 0:  # its stderr read to the end
+                    readers[first - 1].join(STOP_GRACE_S)
+                return _report(procs, tails, first, run_dir)
             if all(c == 0 for c in codes):
                 return 0
             time.sleep(0.2)
@@ -132,9 +137,8 @@ def _terminated(signum, frame):
 
 def _report(procs: list[subprocess.Popen], tails: list[collections.deque], first: int,
             run_dir: str) -> int:
+    """The launcher's line for the first failing member (the others stopped)."""
     code = procs[first].returncode
-    _stop(procs)
-    time.sleep(0.1)  # the reader threads take the last lines
     own = [line for line in tails[first] if line.startswith("error: ")]
     if code == 2:  # a configuration error: every member says the same line; say it once
         if first > 0 and own:

@@ -45,15 +45,14 @@ class Membership:
 
     @property
     def host_port(self) -> tuple[str, int]:
-        host, port = parse_address(self.coordinator)
-        return host, port
+        return parse_address(self.coordinator)
 
 
-def parse_address(address: str, key: str = "grid.coordinator") -> tuple[str, int]:
+def parse_address(address: str) -> tuple[str, int]:
     """'host:port' -> (host, port); a readable error otherwise."""
     host, sep, port = address.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ConfigError(f"{key}: expected HOST:PORT with a port in 1..65535, got "
+        raise ConfigError(f"grid.coordinator: expected HOST:PORT with a port in 1..65535, got "
                           f"{address!r}")
     return host.strip("[]"), int(port)
 
@@ -103,7 +102,7 @@ def rendezvous(group: Membership, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     if group.process_id != 0:
         return _join(group, host, port, deadline, timeout_s)
-    server = socket.create_server(("", port), reuse_port=False)
+    server = socket.create_server(("", port))
     peers: dict[int, socket.socket] = {}
     error = None
     try:
