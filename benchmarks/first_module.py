@@ -10,12 +10,12 @@ time kept (``benchmarks.worker.interleave``), so that other load hits both alike
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import shlex
 import sys
 
+from benchmarks.output import write_results
 from benchmarks.worker import interleave, rollout_program, train_program, trainer_for
 
 # The paper's first module: what the default departs from (docs/power.md).
@@ -66,13 +66,8 @@ def main(argv: list[str]) -> int:
     meta = {"machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
             "jax": jax.__version__, "num_envs": num_envs,
             "command": shlex.join(["python", "-m", "benchmarks.first_module", *argv])}
-    os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "first_module.json"), "w") as f:
-        json.dump({"meta": meta, "rows": rows}, f, indent=1)
     md = markdown(rows, meta)
-    with open(os.path.join(out, "first_module.md"), "w") as f:
-        f.write(md + "\n")
-    print(md)
+    write_results(out, "first_module", {"meta": meta, "rows": rows}, md)
     return 0
 
 

@@ -25,6 +25,8 @@ import sys
 import tempfile
 import time
 
+from benchmarks.output import write_results
+
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -134,13 +136,8 @@ def main(argv: list[str], results_dir: str = RESULTS) -> int:
                        f"{os.cpu_count()} cores", "jax": jax.__version__, "env": env,
             "points": points, "iterations": iterations,
             "command": "python -m benchmarks.grid_processes " + " ".join(argv)}
-    os.makedirs(results_dir, exist_ok=True)
-    with open(os.path.join(results_dir, "grid_processes.json"), "w") as f:
-        json.dump({"meta": meta, "results": results}, f, indent=1)
     md = markdown(results, meta)
-    with open(os.path.join(results_dir, "grid_processes.md"), "w") as f:
-        f.write(md + "\n")
-    print(md)
+    write_results(results_dir, "grid_processes", {"meta": meta, "results": results}, md)
     return 0
 
 

@@ -20,6 +20,7 @@ import subprocess
 import sys
 import time
 
+from benchmarks.output import write_results
 from benchmarks.worker import _memory, _rss_mb
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
@@ -160,13 +161,8 @@ def main(argv: list[str], results_dir: str = RESULTS) -> int:
     meta = {"machine": f"{platform.processor() or platform.machine()}, "
                        f"{os.cpu_count()} cores", "jax": jax.__version__,
             "command": "python -m benchmarks.grid_speedup " + " ".join(argv)}
-    os.makedirs(results_dir, exist_ok=True)
-    with open(os.path.join(results_dir, "grid_speedup.json"), "w") as f:
-        json.dump({"meta": meta, "results": results}, f, indent=1)
     md = markdown(results, meta)
-    with open(os.path.join(results_dir, "grid_speedup.md"), "w") as f:
-        f.write(md + "\n")
-    print(md)
+    write_results(results_dir, "grid_speedup", {"meta": meta, "results": results}, md)
     return 0
 
 
