@@ -11,6 +11,7 @@ run folder keeps every finished batch and checkpoint for ``resume=true``.
 from __future__ import annotations
 
 import collections
+import contextlib
 import os
 import signal
 import socket
@@ -119,6 +120,11 @@ def launch_local(argv: Sequence[str], num_processes: int, run_dir: str, devices:
             failed = [i for i, c in enumerate(codes) if c not in (None, 0)]
             if failed:  # one killed by a signal first: its peers fail after it
                 first = min(failed, key=lambda i: (codes[i] >= 0, i))
+                if codes[first] == 2:  # a configuration error: process 0 says it too
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        procs[0].wait(STOP_GRACE_S)
+                    if procs[0].returncode == 2:
+                        first = 0
                 _stop(procs)
                 if first > 0:  # its stderr read to the end
                     readers[first - 1].join(STOP_GRACE_S)
@@ -140,7 +146,7 @@ def _report(procs: list[subprocess.Popen], tails: list[collections.deque], first
     """The launcher's line for the first failing member (the others stopped)."""
     code = procs[first].returncode
     own = [line for line in tails[first] if line.startswith("error: ")]
-    if code == 2:  # a configuration error: every member says the same line; say it once
+    if code == 2:  # every member says the same line: process 0's is on stderr already
         if first > 0 and own:
             print(own[-1], file=sys.stderr)
         return 2
