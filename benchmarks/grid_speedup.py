@@ -44,8 +44,11 @@ def measure(env: str, points: int, iterations: int, sequential: bool, repeats: i
     """In this process: the vmapped grid over all visible devices, and (if asked) the same
     points one after another on one device."""
     import jax
+    import numpy as np
+    from jax.sharding import NamedSharding, PartitionSpec
 
     from jaxcsdac.envs import Weights
+    from jaxcsdac.train import processes
     from jaxcsdac.train.grid import GridConfig, GridPrograms, grid_mesh, grid_points
     from jaxcsdac.train.run import resolve_config
 
@@ -66,18 +69,24 @@ def measure(env: str, points: int, iterations: int, sequential: bool, repeats: i
     keys, weights = point_inputs(pts, mesh)
     t0 = time.perf_counter()
     state0 = jax.block_until_ready(programs.init(keys, weights))
-    run = programs.run(iterations)
+    chunk = programs.chunk(iterations)  # the program a grid's training calls
+    active = processes.global_array(np.int32(iterations),
+                                    NamedSharding(mesh, PartitionSpec()))
+
+    def run(state):
+        return chunk(state, active)
+
     jax.block_until_ready(run(state0))
     compile_s = time.perf_counter() - t0
     out = {"env": env, "points": points, "iterations": iterations,
            "num_envs": cfg.num_envs, "unroll_length": cfg.unroll_length,
            "devices": mesh.devices.size, "grid_compile_s": compile_s}
-    mem = _memory(run.lower(state0).compile())  # XLA's own accounting of the buffers
+    mem = _memory(chunk.lower(state0, active).compile())  # XLA's own accounting of the buffers
     if mem:
         out["program_bytes"] = int(sum(mem.values()) * 2**20)
         out["program_bytes_per_point"] = out["program_bytes"] / points
     out["vmapped_s"] = _timed(lambda: run(state0), repeats)
-    out["vmapped_cache_size"] = run._cache_size()
+    out["vmapped_cache_size"] = chunk._cache_size()
     steps = points * iterations * cfg.steps_per_iteration
     out["vmapped_steps_per_s"] = steps / out["vmapped_s"]
     if sequential:
@@ -88,7 +97,7 @@ def measure(env: str, points: int, iterations: int, sequential: bool, repeats: i
                   for p in pts]
 
         def one_after_another():
-            return [run1(s, iterations) for s in states]
+            return [run1(s, iterations, np.int32(iterations)) for s in states]
 
         out["sequential_s"] = _timed(one_after_another, repeats)
         out["sequential_cache_size"] = run1._cache_size()

@@ -29,7 +29,7 @@ from jaxcsdac.envs import Weights
 from jaxcsdac.train import processes
 from jaxcsdac.train.checkpoint import Checkpoints
 from jaxcsdac.train.config import TrainConfig
-from jaxcsdac.train.host_loop import host_loop, run_chunks
+from jaxcsdac.train.host_loop import fixed_chunks, host_loop, run_chunks
 from jaxcsdac.train.loop import Trainer, TrainState, make_train
 from jaxcsdac.train.processes import Membership
 from jaxcsdac.train.records import MetricsLog, metrics_rows, read_metrics
@@ -178,12 +178,18 @@ def grid_mesh(devices: int = 0) -> Mesh:
                 (GRID_AXIS,))
 
 
-def sharded(fn: Callable, mesh: Mesh) -> Callable:
+def sharded(fn: Callable, mesh: Mesh, shared_last: bool = False) -> Callable:
     """vmap(fn) over the leading (grid) axis of every argument and output, that axis split
-    over the mesh's devices: each device runs its slice; nothing is communicated."""
+    over the mesh's devices: each device runs its slice; nothing is communicated.
+    ``shared_last``: the last argument is one value for every point (replicated, not
+    vmapped)."""
     spec = PartitionSpec(GRID_AXIS)
-    return jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=spec, out_specs=spec,
-                                 check_vma=False))
+    if not shared_last:
+        return jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=spec,
+                                     out_specs=spec, check_vma=False))
+    body = jax.vmap(fn, in_axes=(0, None))
+    return jax.jit(jax.shard_map(body, mesh=mesh, in_specs=(spec, PartitionSpec()),
+                                 out_specs=spec, check_vma=False))
 
 
 def point_inputs(points: Sequence[GridPoint], mesh: Mesh):
@@ -208,8 +214,19 @@ class GridPrograms:
         return sharded(self.trainer.init, self.mesh)
 
     @functools.lru_cache(maxsize=4)  # noqa: B019 - one compile per chunk length
-    def run(self, num_iterations: int):
-        return sharded(lambda ts: self.trainer.run(ts, num_iterations), self.mesh)
+    def chunk(self, length: int):
+        """The compiled chunk of ``length`` iterations: (stacked state, active) -> (state,
+        metrics {name: (G, length)}), ``active`` as in ``Trainer.run``."""
+        return sharded(lambda ts, active: self.trainer.run(ts, length, active), self.mesh,
+                       shared_last=True)
+
+    def runner(self, length: int):
+        """``run(n)`` for the host loop, n <= ``length``, every n one program: metrics
+        gathered to this process as numpy {name: (G, n)}."""
+        replicated = NamedSharding(self.mesh, PartitionSpec())
+        return fixed_chunks(
+            self.chunk(length), length, to_host=processes.gather, axis=1,
+            active=lambda n: processes.global_array(np.int32(n), replicated))
 
 
 def train_grid_batch(programs: GridPrograms, points: Sequence[GridPoint],
@@ -221,9 +238,10 @@ def train_grid_batch(programs: GridPrograms, points: Sequence[GridPoint],
     ts = programs.init(keys, weights)
     total = programs.trainer.num_iterations
     parts = []
-    for state, m, _, _ in run_chunks(programs.run, ts, 0, total, chunk or total):
+    length = min(chunk or total, total)
+    for state, m, _, _ in run_chunks(programs.runner(length), ts, 0, total, length):
         ts = state
-        parts.append(processes.gather(m))
+        parts.append(m)
     metrics = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
     return ts, metrics, weights
 
@@ -283,7 +301,6 @@ def train_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint
         history[r["slot"]].append(r)
 
     def record(metrics, n, dt):
-        metrics = processes.gather(metrics)
         sps = len(points) * n * cfg.steps_per_iteration / dt
         new = []
         for slot in range(len(points)):
@@ -298,7 +315,8 @@ def train_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint
 
     done = int(processes.first_local(ts.iteration)[0])
     try:
-        for state, sps, n in host_loop(programs.run, ts, done, cfg.num_iterations,
+        run = programs.runner(min(cfg.log_every, cfg.num_iterations))
+        for state, sps, n in host_loop(run, ts, done, cfg.num_iterations,
                                        cfg.log_every, ckpt, cfg.checkpoint_every, record):
             ts = state
             if on_chunk is not None:

@@ -13,6 +13,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import jax
+import numpy as np
 
 from jaxcsdac.config import RunError
 from jaxcsdac.train.checkpoint import Checkpoints
@@ -48,11 +49,32 @@ def check_finite(rows: list[dict]) -> None:
         raise TrainingDiverged(msg)
 
 
+def fixed_chunks(program: Callable[[Any, Any], tuple[Any, Any]], length: int,
+                 active: Callable[[int], Any] = np.int32,
+                 to_host: Callable[[Any], Any] = lambda m: jax.tree.map(np.asarray, m),
+                 axis: int = 0) -> Callable[[int], Callable]:
+    """``run(n)`` for ``run_chunks`` from one compiled chunk: ``program(state, active(n))``
+    runs ``length`` iterations of which the first n count (``Trainer.run``'s ``active``),
+    so a shorter last chunk reuses the program. Its metrics come back through ``to_host``
+    with the first n entries kept along ``axis`` (the iteration axis)."""
+    def run(n: int):
+        if not 0 < n <= length:
+            raise ValueError(f"a chunk of {n} iterations in a program of {length}")
+
+        def chunk(ts):
+            ts, metrics = program(ts, active(n))
+            keep = (slice(None),) * axis + (slice(0, n),)
+            return ts, jax.tree.map(lambda x: x[keep], to_host(metrics))
+        return chunk
+    return run
+
+
 def run_chunks(run: Callable[[int], Callable], ts: Any, done: int, total: int,
                chunk: int) -> Iterator[tuple[Any, Any, int, float]]:
     """Advances ``ts`` from iteration ``done`` to ``total`` in chunks of at most ``chunk``
     iterations; ``run(n)`` is the compiled chunk of n iterations (state -> (state, metrics)).
-    Yields (state, metrics, n, seconds) after each chunk, its metrics ready."""
+    Yields (state, metrics, n, seconds) after each chunk, its metrics ready.
+    ``fixed_chunks`` makes every chunk, the last included, one compiled program."""
     while done < total:
         n = min(chunk, total - done)
         t0 = time.perf_counter()

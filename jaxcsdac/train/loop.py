@@ -315,9 +315,26 @@ class Trainer:
         return new, metrics
 
     # --- the whole run ---
-    def run(self, ts: TrainState, num_iterations: int) -> tuple[TrainState, dict]:
-        """``num_iterations`` iterations as one scan; metrics stacked along axis 0."""
-        return jax.lax.scan(lambda s, _: self.iteration(s), ts, None, length=num_iterations)
+    def run(self, ts: TrainState, num_iterations: int,
+            active: jax.Array | None = None) -> tuple[TrainState, dict]:
+        """``num_iterations`` iterations as one scan; metrics stacked along axis 0.
+
+        ``active`` (an int32 scalar, traced; not batched under ``vmap``): only the first
+        ``active`` iterations run, the rest leave the state as it is and give zero metrics.
+        So one compiled chunk also runs a run's shorter last chunk (the host keeps the first
+        ``active`` rows) instead of compiling a second program for it."""
+        if active is None:
+            return jax.lax.scan(lambda s, _: self.iteration(s), ts, None,
+                                length=num_iterations)
+
+        def skip(s):
+            shapes = jax.eval_shape(self.iteration, s)[1]
+            return s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        def body(s, i):
+            return jax.lax.cond(i < active, self.iteration, skip, s)
+
+        return jax.lax.scan(body, ts, jnp.arange(num_iterations, dtype=jnp.int32))
 
     def train(self, key: jax.Array, hparams: Weights | None = None):
         """The whole training run, pure: (final TrainState, metrics stacked per iteration)."""

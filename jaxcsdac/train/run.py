@@ -17,7 +17,7 @@ from tqdm import tqdm
 from jaxcsdac.config import ConfigError
 from jaxcsdac.train.checkpoint import Checkpoints
 from jaxcsdac.train.config import TrainConfig
-from jaxcsdac.train.host_loop import check_finite, host_loop
+from jaxcsdac.train.host_loop import check_finite, fixed_chunks, host_loop
 from jaxcsdac.train.loop import Trainer, TrainState, make_train
 from jaxcsdac.train.records import MetricsLog, metrics_rows
 from jaxcsdac.train.run_folder import RunFolder, prepare_run_folder
@@ -77,7 +77,9 @@ def train_run(cfg: TrainConfig,
         log.truncate(step)
     elif os.path.exists(log.path):
         os.remove(log.path)
+    length = min(cfg.log_every, cfg.num_iterations)  # one program, whatever is left
     run_chunk = jax.jit(trainer.run, static_argnums=1)
+    run = fixed_chunks(lambda s, active: run_chunk(s, length, active), length)
     done = int(ts.iteration)
     progress = Progress(cfg, done)
 
@@ -90,9 +92,8 @@ def train_run(cfg: TrainConfig,
         return rows
 
     try:
-        for state, rows, n in host_loop(lambda n: lambda s: run_chunk(s, n), ts, done,
-                                        cfg.num_iterations, cfg.log_every, ckpt,
-                                        cfg.checkpoint_every, record):
+        for state, rows, n in host_loop(run, ts, done, cfg.num_iterations, cfg.log_every,
+                                        ckpt, cfg.checkpoint_every, record):
             ts = state
             progress.update(rows, n * cfg.steps_per_iteration)
             if progress_fn is not None:

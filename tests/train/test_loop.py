@@ -1,4 +1,5 @@
-"""make_train: purity, determinism, chunking, vmap over seeds and weights, no recompiles."""
+"""make_train: purity, determinism, chunking (a shorter last chunk in the same program), vmap
+over seeds and weights, no recompiles."""
 
 import jax
 import jax.numpy as jnp
@@ -8,6 +9,7 @@ from support import TINY
 
 from jaxcsdac.train import make_train
 from jaxcsdac.train.grid import GridPoint, GridPrograms, grid_mesh, point_inputs
+from jaxcsdac.train.host_loop import fixed_chunks
 from jaxcsdac.train.run import resolve_config
 
 
@@ -54,11 +56,32 @@ def test_second_chunk_call_does_not_recompile(trainer, run):
 
 
 @pytest.mark.timeout(600)
+def test_a_shorter_last_chunk_runs_in_the_same_program(trainer, run):
+    """``Trainer.run``'s ``active``: 3 then 1 iterations of one 3-iteration program equal
+    4 plain iterations; the skipped ones leave the state alone and give zero metrics; the
+    program is compiled once (a run of 5 iterations logged every 3 used to compile two)."""
+    s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    end, full = run(s0, 4)
+    chunk = jax.jit(trainer.run, static_argnums=1)
+    program = fixed_chunks(lambda s, active: chunk(s, 3, active), 3)
+    s, m1 = program(3)(s0)
+    s, m2 = program(1)(s)
+    assert chunk._cache_size() == 1
+    assert int(s.iteration) == 4 and m1["loss_v0"].shape == (3,) and m2["loss_v0"].shape == (1,)
+    assert_trees_equal(full, jax.tree.map(lambda a, b: np.concatenate([a, b]), m1, m2))
+    assert_trees_equal(end, s)
+    _, raw = chunk(s0, 3, np.int32(1))  # the host keeps the first n rows; the rest are 0
+    assert float(np.abs(np.asarray(raw["loss_v0"][1:])).max()) == 0.0
+    with pytest.raises(ValueError, match="a chunk of 4 iterations in a program of 3"):
+        program(4)
+
+
+@pytest.mark.timeout(600)
 def test_vmap_over_seeds_and_weights(trainer):
     """Two (seed, mu1) points as one vmapped program: the grid's (on one device)."""
     points = [GridPoint(0.0, 100.0, 1.0, 0), GridPoint(1.0, 100.0, 1.0, 1)]
     programs = GridPrograms(trainer, grid_mesh(1))
-    _, m = programs.run(2)(programs.init(*point_inputs(points, programs.mesh)))
+    _, m = programs.runner(2)(2)(programs.init(*point_inputs(points, programs.mesh)))
     assert m["loss_v0"].shape == (2, 2)
     assert bool(jnp.isfinite(m["loss_v0"]).all())
     assert not np.array_equal(np.asarray(m["base_return"][0]), np.asarray(m["base_return"][1]))
