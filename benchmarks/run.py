@@ -203,6 +203,34 @@ def goals(rows: list[dict], refs: list[dict]) -> list[dict]:
     return out
 
 
+def time_split(rows: list[dict], refs: list[dict]) -> list[dict]:
+    """Where a training iteration's time goes, per (env, physics, devices, batch) measured at
+    all three levels, in seconds per million env steps: the env (physics, downlink, reset;
+    random actions), what the rollout adds (the four policies' and the critics' inference,
+    the trajectory) and what training adds (GAE, the D^Lambda mask, every network's and
+    lambda's update). Beside it, the time per million steps that twice Brax's PPO rate at
+    the same batch and devices would allow."""
+    out = []
+    for r in rows:
+        if r["level"] != "train":
+            continue
+        match = {k: r[k] for k in ("env", "physics", "devices", "batch")}
+        env, roll = _row(rows, level="env", **match), _row(rows, level="rollout", **match)
+        if not (env and roll):
+            continue
+        per = {name: 1e6 / x["env_steps_per_s"] for name, x in
+               (("env", env), ("rollout", roll), ("train", r))}
+        split = {**match, "env_s": per["env"], "policies_s": per["rollout"] - per["env"],
+                 "update_s": per["train"] - per["rollout"], "train_s": per["train"]}
+        brax = next((x for x in refs if x["kind"] == "brax_ppo" and "env_steps_per_s" in x
+                     and x["batch"] == r["batch"] and x.get("devices", 1) == r["devices"]
+                     and r["env"] == "ant"), None)
+        if brax:
+            split["twice_brax_s"] = 1e6 / (2 * brax["env_steps_per_s"])
+        out.append(split)
+    return out
+
+
 # --- outputs ---
 
 def _fmt(x, digits=0) -> str:
@@ -242,6 +270,22 @@ def markdown(report: dict) -> str:
                      f"{r['batch']} | {_fmt(r['env_steps_per_s'])} | "
                      f"{_fmt(r.get('physics_steps_per_s'))} | {r['compile_s']:.1f} | "
                      f"{_fmt(r.get('temp_mb'), 1)} |")
+    lines += ["", "## Where the time goes", "",
+              "Seconds per million env steps of each level's program, and their differences: "
+              "the env (physics, downlink, auto-reset), what the rollout adds (inference of "
+              "the four policies and the critics), what training adds (GAE and the update of "
+              "every network); 2x Brax: the whole iteration's time that twice Brax's PPO rate "
+              "at the same batch and devices allows.", "",
+              "| env | physics | devices | batch | env s | + policies s | + update s | "
+              "iteration s | env / policies / update | 2x Brax s |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for t in sorted(time_split(report["rows"], report["references"]),
+                    key=lambda t: (t["env"], t["physics"], t["devices"], t["batch"])):
+        shares = "/".join(f"{100 * t[k] / t['train_s']:.0f}%"
+                          for k in ("env_s", "policies_s", "update_s"))
+        lines.append(f"| {t['env']} | {t['physics']} | {t['devices']} | {t['batch']} | "
+                     f"{t['env_s']:.1f} | {t['policies_s']:.1f} | {t['update_s']:.1f} | "
+                     f"{t['train_s']:.1f} | {shares} | {_fmt(t.get('twice_brax_s'), 1)} |")
     lines += ["", "## References (Ant)", "",
               "| reference | devices | batch | env steps/s | physics steps/s | notes |",
               "|---|---|---|---|---|---|"]

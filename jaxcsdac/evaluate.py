@@ -55,7 +55,7 @@ def agent_policy(trainer: Trainer, ts: TrainState, deterministic: bool = True) -
     def policy(state: ICPSState, key: jax.Array) -> ICPSAction:
         o0 = ts.obs0_stats.normalize(state.obs.base, trainer.cfg.normalize_obs)
         o1 = ts.obs1_stats.normalize(state.obs.first, trainer.cfg.normalize_obs)
-        dec = trainer.agent.act(ts.params, o0, o1, key, deterministic=deterministic)
+        dec = trainer.agent.decide(ts.params, o0, o1, key, deterministic=deterministic)
         return trainer.to_env_action(dec)
 
     return policy

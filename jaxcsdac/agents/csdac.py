@@ -233,7 +233,25 @@ class CSDACAgent:
 
     def act(self, params: dict, obs0: jax.Array, obs1: jax.Array, key: jax.Array,
             deterministic: bool = False) -> Decision:
-        """The cascade for one env (vmap it): beta, then u, then A given beta, then P."""
+        """The cascade for one env (vmap it): beta, then u, then A given beta, then P, with
+        the four critics' values at this state."""
+        return self.with_values(params, self.decide(params, obs0, obs1, key, deterministic),
+                                obs0, obs1)
+
+    def with_values(self, params: dict, dec: Decision, obs0: jax.Array, obs1: jax.Array
+                    ) -> Decision:
+        """``dec`` with V^0, V^1, Gamma_C and V^L1 at the state it was taken in; any leading
+        dims. The rollout calls it once on the whole trajectory (one batched evaluation of
+        each critic) rather than at every step, where acting does not need them."""
+        obs1_full = cascade_first_obs(obs1, dec.beta)
+        return dec.replace(v0=self.base_value(params, obs0),
+                           v1=self.first_value(params, obs1_full),
+                           vc=self.cost_value(params, obs0),
+                           v_l1=self.power_value(params, obs1_full, dec.assign))
+
+    def decide(self, params: dict, obs0: jax.Array, obs1: jax.Array, key: jax.Array,
+               deterministic: bool = False) -> Decision:
+        """``act`` without the critics (their fields 0): what acting needs."""
         nets = self.nets
         kb, ku, ka, kp = jax.random.split(key, 4)
         logits0 = self.trigger_logits(params, obs0)
@@ -267,10 +285,8 @@ class CSDACAgent:
             logp_l0=ppo.gaussian_log_prob(u_raw, mean_u, log_std_u).sum(-1),
             logp_h1=ppo.categorical_log_prob(logits1, assign).sum(-1),
             logp_l1=ppo.gaussian_log_prob(level, mean_p, log_std_p) * self._assigned(assign),
-            v0=nets.base_value.apply(params["v0"], obs0)[0],
-            v1=nets.first_value.apply(params["v1"], obs1_full)[0],
-            vc=self.cost_value(params, obs0),
-            v_l1=self.power_value(params, obs1_full, assign),
+            v0=jnp.float32(0), v1=jnp.float32(0), vc=jnp.float32(0),
+            v_l1=jnp.zeros(assign.shape, jnp.float32),
         )
 
     def base_value(self, params: dict, obs0: jax.Array) -> jax.Array:

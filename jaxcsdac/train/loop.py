@@ -125,7 +125,7 @@ class Trainer:
     # --- one iteration ---
     def _rollout(self, ts: TrainState, key: jax.Array):
         agent, env, n = self.agent, self.env, self.cfg.num_envs
-        act = jax.vmap(agent.act, in_axes=(None, 0, 0, 0))
+        act = jax.vmap(agent.decide, in_axes=(None, 0, 0, 0))
 
         def step(carry, k):
             env_state, running, done_sums, done_count = carry
@@ -136,16 +136,13 @@ class Trainer:
             nxt = jax.vmap(env.step)(env_state, self.to_env_action(dec))
             info = nxt.info
             next_o0 = self._norm0(ts, info.final_base_obs)
-            v0_next = agent.base_value(ts.params, next_o0)
-            vc_next = agent.cost_value(ts.params, next_o0)
             running = jax.tree.map(jnp.add, running, episode_increments(nxt))
             done_sums = jax.tree.map(lambda s, r: s + r * nxt.done, done_sums, running)
             done_count = done_count + nxt.done.sum()
             running = jax.tree.map(lambda r: r * (1.0 - nxt.done), running)
             out = dict(
                 raw0=env_state.obs.base, raw1=env_state.obs.first, obs0=o0, obs1=o1,
-                next_obs0=next_o0, dec=dec, u_applied=info.u_applied, v0_next=v0_next,
-                vc_next=vc_next,
+                next_obs0=next_o0, dec=dec, u_applied=info.u_applied,
                 r0=nxt.reward_base, r1=nxt.reward_first, terminated=info.terminated,
                 done=nxt.done, constraint=info.constraint, beta=info.beta,
                 delivered=info.delivered, tx_power=info.tx_power,
@@ -157,6 +154,11 @@ class Trainer:
         zeros = jax.tree.map(jnp.zeros_like, ts.episodes.running)
         carry = (ts.env_state, ts.episodes.running, zeros, jnp.float32(0.0))
         carry, traj = jax.lax.scan(step, carry, jax.random.split(key, self.cfg.unroll_length))
+        # The critics, once over the whole (T, B) trajectory: acting does not need them.
+        params = ts.params
+        traj["dec"] = agent.with_values(params, traj["dec"], traj["obs0"], traj["obs1"])
+        traj["v0_next"] = agent.base_value(params, traj["next_obs0"])
+        traj["vc_next"] = agent.cost_value(params, traj["next_obs0"])
         return carry, traj
 
     def _multiplier_step(self, ts: TrainState, traj: dict):
@@ -320,21 +322,23 @@ class Trainer:
         """``num_iterations`` iterations as one scan; metrics stacked along axis 0.
 
         ``active`` (an int32 scalar, traced; not batched under ``vmap``): only the first
-        ``active`` iterations run, the rest leave the state as it is and give zero metrics.
-        So one compiled chunk also runs a run's shorter last chunk (the host keeps the first
-        ``active`` rows) instead of compiling a second program for it."""
+        ``active`` iterations run, as a loop with that trip count, and the metrics of the
+        rest are zero. So one compiled chunk also runs a run's shorter last chunk (the host
+        keeps the first ``active`` rows) instead of compiling a second program for it. (A
+        ``cond`` around each iteration of the scan measured 8% slower on Ant.)"""
         if active is None:
             return jax.lax.scan(lambda s, _: self.iteration(s), ts, None,
                                 length=num_iterations)
+        shapes = jax.eval_shape(self.iteration, ts)[1]
+        stacked = jax.tree.map(lambda x: jnp.zeros((num_iterations, *x.shape), x.dtype),
+                               shapes)
 
-        def skip(s):
-            shapes = jax.eval_shape(self.iteration, s)[1]
-            return s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        def body(i, carry):
+            s, out = carry
+            s, metrics = self.iteration(s)
+            return s, jax.tree.map(lambda o, m: o.at[i].set(m), out, metrics)
 
-        def body(s, i):
-            return jax.lax.cond(i < active, self.iteration, skip, s)
-
-        return jax.lax.scan(body, ts, jnp.arange(num_iterations, dtype=jnp.int32))
+        return jax.lax.fori_loop(0, jnp.minimum(active, num_iterations), body, (ts, stacked))
 
     def train(self, key: jax.Array, hparams: Weights | None = None):
         """The whole training run, pure: (final TrainState, metrics stacked per iteration)."""

@@ -36,6 +36,24 @@ def test_subcarriers_never_assigned_twice(agent):
     assert set(np.unique(dec.beta)) == {0, 1}
 
 
+def test_critics_once_over_a_trajectory_equal_each_steps_own(agent):
+    """``decide`` then one ``with_values`` over (T, B) (the rollout's way) gives what ``act``
+    gives per env and step: the same decision, each critic evaluated at its own state."""
+    params = agent.init(jax.random.PRNGKey(0))
+    o0, o1, dec = decisions(agent, params, n=24)
+    decide = jax.vmap(agent.decide, in_axes=(None, 0, 0, 0))
+    keys = jax.random.split(jax.random.split(jax.random.PRNGKey(0), 3)[2], 24)
+    bare = decide(params, o0, o1, keys)
+    assert float(jnp.abs(bare.v0).max()) == 0.0 and float(jnp.abs(bare.v_l1).max()) == 0.0
+    shape = lambda x: x.reshape((4, 6) + x.shape[1:])  # noqa: E731 - (T, B) of 24 samples
+    full = agent.with_values(params, jax.tree.map(shape, bare), shape(o0), shape(o1))
+    for name in ("beta", "assign", "power_level", "logp_l1", "v0", "v1", "vc", "v_l1"):
+        np.testing.assert_allclose(np.asarray(getattr(full, name)),
+                                   np.asarray(shape(getattr(dec, name))), rtol=1e-5,
+                                   atol=1e-6, err_msg=name)
+    assert float(jnp.abs(full.v_l1).max()) > 0.0  # the per-sub-carrier critic is on
+
+
 def test_periodic_always_updates():
     agent = CSDACAgent(SIZES, AgentConfig(hidden=(16,), periodic=True))
     _, _, dec = decisions(agent, agent.init(jax.random.PRNGKey(0)))
