@@ -67,6 +67,11 @@ class AgentConfig:
     # pi_H0 sees beta[k-1] (the paper's S^H0); false hides it from the trigger, which then
     # decides on the plant state and the held input alone (no exact-alternation shortcut)
     trigger_prev_beta: bool = True
+    # during collection pi_H0 sends with probability at least this (beta = 1 drawn from
+    # send_floor + (1 - send_floor) pi_H0(1)), and its PPO ratio is against that behaviour
+    # probability; a way out of the passive trap (pi_L0 learns only where beta = 1). The
+    # test episodes use pi_H0 itself. 0: the paper's sampling
+    send_floor: float = 0.0
     power_init: float = 0.6  # initial mean unit power level (0.6: about +2 dBm)
     u_log_std: float = -0.5
     power_log_std: float = -3.0
@@ -177,6 +182,16 @@ class CSDACAgent:
             obs0 = obs0.at[..., col].set(0.0)
         return self.nets.base_policy.apply(params["pi_h0"], obs0)
 
+    def behaviour_trigger_logits(self, logits0: jax.Array) -> jax.Array:
+        """The logits beta is drawn from during collection: pi_H0's, or with ``send_floor``
+        f the mixture P(beta = 1) = f + (1 - f) pi_H0(1) (log-probabilities, (..., 2))."""
+        f = self.cfg.send_floor
+        if f == 0.0:
+            return logits0
+        logp = jax.nn.log_softmax(logits0)
+        return jnp.stack([jnp.log1p(-f) + logp[..., 0],
+                          jnp.logaddexp(jnp.log(f), jnp.log1p(-f) + logp[..., 1])], -1)
+
     def _control_input(self, obs0, beta):
         return jnp.concatenate([obs0, jnp.asarray(beta, obs0.dtype)[..., None]], -1)
 
@@ -255,12 +270,14 @@ class CSDACAgent:
         nets = self.nets
         kb, ku, ka, kp = jax.random.split(key, 4)
         logits0 = self.trigger_logits(params, obs0)
+        behaviour0 = logits0
         if self.cfg.periodic:
             beta = jnp.int32(1)
         elif deterministic:
             beta = jnp.argmax(logits0).astype(jnp.int32)
         else:
-            beta = jax.random.categorical(kb, logits0).astype(jnp.int32)
+            behaviour0 = self.behaviour_trigger_logits(logits0)
+            beta = jax.random.categorical(kb, behaviour0).astype(jnp.int32)
         mean_u, log_std_u = nets.control_policy.apply(
             params["pi_l0"], self._control_input(obs0, beta))
         noise_u = jax.random.normal(ku, mean_u.shape)
@@ -281,7 +298,7 @@ class CSDACAgent:
             u_raw=u_raw,
             assign=assign,
             power_level=level,
-            logp_h0=ppo.categorical_log_prob(logits0, beta),
+            logp_h0=ppo.categorical_log_prob(behaviour0, beta),
             logp_l0=ppo.gaussian_log_prob(u_raw, mean_u, log_std_u).sum(-1),
             logp_h1=ppo.categorical_log_prob(logits1, assign).sum(-1),
             logp_l1=ppo.gaussian_log_prob(level, mean_p, log_std_p) * self._assigned(assign),

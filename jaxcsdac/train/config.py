@@ -155,6 +155,7 @@ register_specs(AgentConfig, {
     "lambda_min_samples": Spec(ge=1),
     "lambda_max": Spec(gt=0.0),
     "power_init": Spec(gt=0.0, lt=1.0),
+    "send_floor": Spec(ge=0.0, lt=1.0),
 })
 
 

@@ -54,6 +54,36 @@ def test_critics_once_over_a_trajectory_equal_each_steps_own(agent):
     assert float(jnp.abs(full.v_l1).max()) > 0.0  # the per-sub-carrier critic is on
 
 
+def test_send_floor_draws_from_the_mixture_and_records_its_probability():
+    """send_floor f: P(beta = 1) = f + (1 - f) pi_H0(1) by hand, the recorded log-prob is
+    that behaviour probability's (the PPO ratio's denominator), and the test policy
+    (deterministic) is pi_H0's own argmax; f = 0 is the plain draw, bit for bit."""
+    plain = CSDACAgent(SIZES, AgentConfig(hidden=(16, 16)))
+    floored = CSDACAgent(SIZES, AgentConfig(hidden=(16, 16), send_floor=0.3))
+    logits = jnp.array([[2.0, -1.0], [0.0, 0.0]])
+    p1 = np.exp(-1.0) / (np.exp(2.0) + np.exp(-1.0))
+    q = np.exp(np.asarray(jax.nn.log_softmax(floored.behaviour_trigger_logits(logits))))
+    np.testing.assert_allclose(q[:, 1], [0.3 + 0.7 * p1, 0.3 + 0.7 * 0.5], rtol=1e-6)
+    np.testing.assert_allclose(q.sum(-1), 1.0, rtol=1e-6)
+    assert plain.behaviour_trigger_logits(logits) is logits
+
+    params = plain.init(jax.random.PRNGKey(0))
+    o0, o1, dec = decisions(plain, params, n=4096)
+    _, _, dec_f = decisions(floored, params, n=4096)
+    p_send = np.exp(np.asarray(plain.trigger_logits(params, o0)))
+    p_send = p_send[:, 1] / p_send.sum(-1)
+    want = 0.3 + 0.7 * p_send
+    assert abs(float(dec_f.beta.mean()) - want.mean()) < 4 * np.sqrt(0.25 / 4096)
+    recorded = np.where(np.asarray(dec_f.beta) == 1, want, 1.0 - want)
+    np.testing.assert_allclose(np.exp(np.asarray(dec_f.logp_h0)), recorded, rtol=1e-5)
+    np.testing.assert_allclose(np.exp(np.asarray(dec.logp_h0)),
+                               np.where(np.asarray(dec.beta) == 1, p_send, 1 - p_send),
+                               rtol=1e-5)
+    greedy = jax.vmap(lambda a, b, k: floored.act(params, a, b, k, deterministic=True))(
+        o0[:64], o1[:64], jax.random.split(jax.random.PRNGKey(1), 64))
+    np.testing.assert_array_equal(np.asarray(greedy.beta), (p_send[:64] > 0.5).astype(int))
+
+
 def test_periodic_always_updates():
     agent = CSDACAgent(SIZES, AgentConfig(hidden=(16,), periodic=True))
     _, _, dec = decisions(agent, agent.init(jax.random.PRNGKey(0)))
