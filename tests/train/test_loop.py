@@ -57,23 +57,25 @@ def test_second_chunk_call_does_not_recompile(trainer, run):
 
 @pytest.mark.timeout(600)
 def test_a_shorter_last_chunk_runs_in_the_same_program(trainer, run):
-    """``Trainer.run``'s ``active``: 3 then 1 iterations of one 3-iteration program equal
-    4 plain iterations; the skipped ones leave the state alone and give zero metrics; the
-    program is compiled once (a run of 5 iterations logged every 3 used to compile two)."""
+    """``Trainer.run``'s ``active``: 2, 1 and 1 iterations of one 2-iteration program (the
+    one ``train_run`` compiles for TINY) equal 4 plain iterations; the skipped ones leave
+    the state alone and give zero metrics; the program is compiled once (a run of 5
+    iterations logged every 3 used to compile two)."""
     s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     end, full = run(s0, 4)
     chunk = jax.jit(trainer.run, static_argnums=1)
-    program = fixed_chunks(lambda s, active: chunk(s, 3, active), 3)
-    s, m1 = program(3)(s0)
+    program = fixed_chunks(lambda s, active: chunk(s, 2, active), 2)
+    s, m1 = program(2)(s0)
     s, m2 = program(1)(s)
+    s, m3 = program(1)(s)
     assert chunk._cache_size() == 1
-    assert int(s.iteration) == 4 and m1["loss_v0"].shape == (3,) and m2["loss_v0"].shape == (1,)
-    assert_trees_equal(full, jax.tree.map(lambda a, b: np.concatenate([a, b]), m1, m2))
+    assert int(s.iteration) == 4 and m1["loss_v0"].shape == (2,) and m2["loss_v0"].shape == (1,)
+    assert_trees_equal(full, jax.tree.map(lambda *m: np.concatenate(m), m1, m2, m3))
     assert_trees_equal(end, s)
-    _, raw = chunk(s0, 3, np.int32(1))  # the host keeps the first n rows; the rest are 0
+    _, raw = chunk(s0, 2, np.int32(1))  # the host keeps the first n rows; the rest are 0
     assert float(np.abs(np.asarray(raw["loss_v0"][1:])).max()) == 0.0
-    with pytest.raises(ValueError, match="a chunk of 4 iterations in a program of 3"):
-        program(4)
+    with pytest.raises(ValueError, match="a chunk of 3 iterations in a program of 2"):
+        program(3)
 
 
 @pytest.mark.timeout(600)
