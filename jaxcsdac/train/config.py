@@ -85,6 +85,12 @@ class TrainConfig:
         return self.total_env_steps // self.steps_per_iteration
 
     @property
+    def chunk_length(self) -> int:
+        """Iterations per compiled chunk (``log_every``, at most the run): every chunk of a
+        run, a shorter last one included, is one call of this program."""
+        return min(self.log_every, self.num_iterations)
+
+    @property
     def env_kwargs(self) -> dict[str, Any]:
         return dict(self.env_config)
 

@@ -315,9 +315,9 @@ def train_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint
 
     done = int(processes.first_local(ts.iteration)[0])
     try:
-        run = programs.runner(min(cfg.log_every, cfg.num_iterations))
+        run = programs.runner(cfg.chunk_length)
         for state, sps, n in host_loop(run, ts, done, cfg.num_iterations,
-                                       cfg.log_every, ckpt, cfg.checkpoint_every, record):
+                                       cfg.chunk_length, ckpt, cfg.checkpoint_every, record):
             ts = state
             if on_chunk is not None:
                 on_chunk(len(idx) * n * cfg.steps_per_iteration, sps,

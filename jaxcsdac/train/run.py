@@ -77,7 +77,7 @@ def train_run(cfg: TrainConfig,
         log.truncate(step)
     elif os.path.exists(log.path):
         os.remove(log.path)
-    length = min(cfg.log_every, cfg.num_iterations)  # one program, whatever is left
+    length = cfg.chunk_length
     run_chunk = jax.jit(trainer.run, static_argnums=1)
     run = fixed_chunks(lambda s, active: run_chunk(s, length, active), length)
     done = int(ts.iteration)
@@ -92,7 +92,7 @@ def train_run(cfg: TrainConfig,
         return rows
 
     try:
-        for state, rows, n in host_loop(run, ts, done, cfg.num_iterations, cfg.log_every,
+        for state, rows, n in host_loop(run, ts, done, cfg.num_iterations, length,
                                         ckpt, cfg.checkpoint_every, record):
             ts = state
             progress.update(rows, n * cfg.steps_per_iteration)
