@@ -329,16 +329,13 @@ class Trainer:
         if active is None:
             return jax.lax.scan(lambda s, _: self.iteration(s), ts, None,
                                 length=num_iterations)
-        # Jitted, so that the metrics' shapes and the loop's body share one trace (tracing
-        # Ant's iteration takes seconds).
-        iteration = jax.jit(self.iteration)
-        shapes = jax.eval_shape(iteration, ts)[1]
+        shapes = jax.eval_shape(self.iteration, ts)[1]
         stacked = jax.tree.map(lambda x: jnp.zeros((num_iterations, *x.shape), x.dtype),
                                shapes)
 
         def body(i, carry):
             s, out = carry
-            s, metrics = iteration(s)
+            s, metrics = self.iteration(s)
             return s, jax.tree.map(lambda o, m: o.at[i].set(m), out, metrics)
 
         return jax.lax.fori_loop(0, jnp.minimum(active, num_iterations), body, (ts, stacked))
