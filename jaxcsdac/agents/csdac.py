@@ -42,7 +42,10 @@ class AgentConfig:
 
     hidden: tuple[int, ...] = (64, 64)
     clip_eps: float = 0.2
-    entropy_coef: float = 0.03  # on the discrete policies pi_H0 and pi_H1
+    entropy_coef: float = 0.03  # on the sub-carrier policy pi_H1
+    # on the trigger pi_H0: its entropy bonus pulls P(send) towards 1/2, so it sets how
+    # often the trained trigger sends where the plant does not need an update
+    trigger_entropy_coef: float = 0.03
     value_loss: str = "abs"  # "abs" (the paper) or "squared"
     alpha3: float = 0.1
     rho: float = 1e-3  # Lambda = {s : C(s) >= rho}
@@ -381,7 +384,7 @@ class CSDACAgent:
 
         total = (loss_h0 + loss_l0 + loss_stab + loss_v0 + loss_gamma
                  + loss_h1 + loss_l1 + loss_v1 + loss_vl1
-                 - cfg.entropy_coef * (ent_h0 + ent_h1))
+                 - cfg.trigger_entropy_coef * ent_h0 - cfg.entropy_coef * ent_h1)
         diag = {
             "loss_pi_h0": loss_h0, "loss_pi_l0": loss_l0, "loss_v0": loss_v0,
             "loss_gamma_c": loss_gamma, "delta": jax.lax.stop_gradient(delta),

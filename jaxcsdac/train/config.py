@@ -140,6 +140,7 @@ register_specs(AgentConfig, {
     "hidden": Spec(ge=1),
     "clip_eps": Spec(gt=0.0),
     "entropy_coef": Spec(ge=0.0),
+    "trigger_entropy_coef": Spec(ge=0.0),
     "value_loss": Spec(choices=("abs", "squared")),
     "alpha3": Spec(ge=0.0),
     "rho": Spec(ge=0.0),

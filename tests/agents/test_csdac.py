@@ -121,6 +121,42 @@ def test_control_policy_gets_no_ppo_gradient_without_updates():
     assert any(float(jnp.abs(x).max()) > 0.0 for x in jax.tree.leaves(g1["pi_l0"]))
 
 
+def test_trigger_entropy_coefficient_reaches_the_trigger_alone():
+    """trigger_entropy_coef weighs pi_H0's entropy bonus, entropy_coef pi_H1's: changing
+    one moves its own policy's gradient by exactly that coefficient times the gradient of
+    the entropy, and leaves every other network's gradient unchanged."""
+    base = AgentConfig(hidden=(16, 16))
+    params = CSDACAgent(SIZES, base).init(jax.random.PRNGKey(0))
+    mb = make_batch(CSDACAgent(SIZES, base), params)
+    key = jax.random.PRNGKey(1)
+
+    def grads(**kw):
+        agent = CSDACAgent(SIZES, AgentConfig(hidden=(16, 16), **kw))
+        return jax.jit(jax.grad(lambda p: agent.loss(p, jnp.float32(1.0), mb, key)[0]))(params)
+
+    def ent_h0(p):  # the trigger's mean entropy on the minibatch, by hand
+        logits = CSDACAgent(SIZES, base).trigger_logits(p, mb.obs0)
+        logp = jax.nn.log_softmax(logits)
+        return -(jnp.exp(logp) * logp).sum(-1).mean()
+
+    g0 = grads(trigger_entropy_coef=0.0, entropy_coef=0.0)
+    g1 = grads(trigger_entropy_coef=0.5, entropy_coef=0.0)
+    g_ent = jax.grad(ent_h0)(params)["pi_h0"]
+    for a, b, e in zip(jax.tree.leaves(g1["pi_h0"]), jax.tree.leaves(g0["pi_h0"]),
+                       jax.tree.leaves(g_ent), strict=True):
+        np.testing.assert_allclose(np.asarray(a - b), -0.5 * np.asarray(e), atol=1e-6)
+    assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g_ent)) > 1e-4
+    for name in params:
+        if name != "pi_h0":
+            for a, b in zip(jax.tree.leaves(g1[name]), jax.tree.leaves(g0[name]), strict=True):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+    g2 = grads(trigger_entropy_coef=0.0, entropy_coef=0.5)  # pi_H1's coefficient
+    for a, b in zip(jax.tree.leaves(g2["pi_h0"]), jax.tree.leaves(g0["pi_h0"]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert any(float(jnp.abs(a - b).max()) > 0 for a, b in
+               zip(jax.tree.leaves(g2["pi_h1"]), jax.tree.leaves(g0["pi_h1"]), strict=True))
+
+
 def test_stability_term_reaches_both_base_actors_not_gamma():
     """The paper form's lambda * Delta (and the contraction form's reparam gradient)."""
     for cfg in (AgentConfig(hidden=(16, 16), lyapunov_form="paper"),
