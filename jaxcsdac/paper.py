@@ -66,7 +66,7 @@ class PaperConfig:
     seeds: int = 3  # cart-pole training seeds (CSDAC, periodic)
     ant_seeds: int = 2  # Ant training seeds (CSDAC, lambda = 0)
     episodes: int = 50
-    cartpole_steps: int = 2_000_000
+    cartpole_steps: int = 3_000_000  # conf/cartpole.yaml's budget
     ant_steps: int = 1_000_000
     sac_steps: int = 200_000
     sac_seeds: int = 1

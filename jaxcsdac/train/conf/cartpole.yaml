@@ -1,6 +1,6 @@
 # Training defaults for env=cartpole (any key can be overridden as key=value).
 env: cartpole
-total_env_steps: 2000000
+total_env_steps: 3000000
 num_envs: 256
 unroll_length: 32
 update_epochs: 4
