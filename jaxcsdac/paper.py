@@ -43,7 +43,7 @@ from jaxcsdac.evaluate import (
 from jaxcsdac.report import figure_home, write_block
 from jaxcsdac.sweep import grid_run
 from jaxcsdac.train.grid import GridConfig, load_grid_point, point_metrics
-from jaxcsdac.train.run import resolve_config
+from jaxcsdac.train.run import env_defaults, resolve_config
 from jaxcsdac.train.run_folder import RunFolder
 
 TABLE_METRICS = ("updates", "delivered_updates", "mean_power_w", "mean_bs_power_w",
@@ -66,7 +66,9 @@ class PaperConfig:
     seeds: int = 3  # cart-pole training seeds (CSDAC, periodic)
     ant_seeds: int = 2  # Ant training seeds (CSDAC, lambda = 0)
     episodes: int = 50
-    cartpole_steps: int = 3_000_000  # conf/cartpole.yaml's budget
+    # conf/cartpole.yaml's budget, read from it: one place for the default
+    cartpole_steps: int = dataclasses.field(
+        default_factory=lambda: env_defaults("cartpole")["total_env_steps"])
     ant_steps: int = 1_000_000
     sac_steps: int = 200_000
     sac_seeds: int = 1
