@@ -59,6 +59,10 @@ class AgentConfig:
     # Gamma_C's target in the paper/reparam forms: "cost" C(s,a), or "discounted"
     lyapunov_target: str = "cost"
     lyapunov_discount: float = 0.99  # gamma of the discounted cost (the cost critic's)
+    # the cost critic after a termination: "repeat" (the terminal state absorbs, its cost
+    # repeated forever: a fall is expensive) or "zero" (no cost after it: a fall ends the
+    # cost, so under lambda a plant outside the bound is paid to fall)
+    terminal_cost: str = "repeat"
     lambda_init: float = 1.0
     lambda_lr: float = 0.05  # paper form: dual ascent on Delta, in log space
     lambda_ki: float = 0.05  # contraction form: the PI's integral gain, per iteration

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxcsdac.agents.ppo import masked_mean
+from jaxcsdac.agents.ppo import gae, masked_mean
 
 
 def replay_mask(in_lambda: jax.Array, episode_ends: jax.Array) -> jax.Array:
@@ -150,6 +150,24 @@ def pi_step(m: Multiplier, e: jax.Array, count: jax.Array, ki: float, kp: float,
     new = Multiplier(value=value, integral=integral, e_avg=e_avg)
     go = count >= min_samples
     return jax.tree.map(lambda a, b: jnp.where(go, a, b), new, m)
+
+
+def cost_advantage(cost: jax.Array, values: jax.Array, next_values: jax.Array,
+                   terminated: jax.Array, done: jax.Array, discount: float, gae_lambda: float,
+                   terminal_cost: str = "repeat") -> tuple[jax.Array, jax.Array]:
+    """A^C and Gamma_C's target by GAE on the cost, all (T, B).
+
+    ``terminal_cost="repeat"``: a termination leads to an absorbing state whose cost C stays
+    forever, worth C / (1 - gamma_C), as the contraction estimate's window holds the
+    terminal cost repeated. ``"zero"``: nothing after a termination, as for the reward;
+    then a plant outside the bound escapes its cost by falling, and lambda pays it to.
+    """
+    if terminal_cost == "zero":
+        return gae(cost, values, next_values, terminated, done, discount, gae_lambda)
+    absorbed = cost / (1.0 - discount)
+    next_values = jnp.where(terminated > 0, absorbed, next_values)
+    return gae(cost, values, next_values, jnp.zeros_like(terminated), done, discount,
+               gae_lambda)
 
 
 def lagrangian_advantage(adv_reward: jax.Array, adv_cost: jax.Array, lam: jax.Array

@@ -154,6 +154,7 @@ register_specs(AgentConfig, {
     "lyapunov_horizon": Spec(ge=1),
     "lyapunov_target": Spec(choices=("cost", "discounted")),
     "lyapunov_discount": Spec(ge=0.0, le=1.0),
+    "terminal_cost": Spec(choices=("repeat", "zero")),
     "lambda_init": Spec(gt=0.0, relation=("<=", "lambda_max")),
     "lambda_lr": Spec(gt=0.0),
     "lambda_ki": Spec(ge=0.0),
@@ -168,3 +169,7 @@ register_specs(AgentConfig, {
 
 def validate_agent(cfg: AgentConfig) -> None:
     check_fields(cfg)
+    if cfg.terminal_cost == "repeat" and cfg.lyapunov_discount >= 1.0:
+        raise ConfigError("terminal_cost: 'repeat' needs lyapunov_discount < 1 (the terminal "
+                          f"cost repeated forever sums to C / (1 - gamma)), got "
+                          f"{cfg.lyapunov_discount}; set terminal_cost=zero or a discount < 1")

@@ -183,9 +183,9 @@ class Trainer:
         if agent.cost_critic:
             # The cost on the reward's scale, so that lambda prices C in units of R^0.
             c = traj["constraint"] * cfg.reward_scale_base
-            adv_c, target_c = ppo.gae(c, dec.vc, traj["vc_next"], traj["terminated"],
-                                      traj["done"], agent.cfg.lyapunov_discount,
-                                      cfg.gae_lambda)
+            adv_c, target_c = lyapunov.cost_advantage(
+                c, dec.vc, traj["vc_next"], traj["terminated"], traj["done"],
+                agent.cfg.lyapunov_discount, cfg.gae_lambda, agent.cfg.terminal_cost)
             adv0 = lyapunov.lagrangian_advantage(adv0, adv_c, lam)
         # The first module's task continues across plant episodes (the network does not
         # terminate): bootstrap through resets, and from V^1 at the rollout's end with

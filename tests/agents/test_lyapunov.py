@@ -166,9 +166,11 @@ def test_cost_advantage_against_a_plain_loop():
     term = np.zeros(t_len)
     term[5] = 1.0
     done = term.copy()
-    adv_c, _ = ppo.gae(*(jnp.asarray(x, jnp.float32)[:, None] for x in (c, v, v_next, term,
-                                                                         done)),
-                       gamma, lam_gae)
+    args = [jnp.asarray(x, jnp.float32)[:, None] for x in (c, v, v_next, term, done)]
+    adv_c, _ = lyapunov.cost_advantage(*args, gamma, lam_gae, terminal_cost="zero")
+    # the zero form is the reward's GAE on the cost
+    np.testing.assert_array_equal(np.asarray(adv_c), np.asarray(ppo.gae(*args, gamma,
+                                                                          lam_gae)[0]))
     want, acc = np.zeros(t_len), 0.0
     for t in reversed(range(t_len)):
         delta = c[t] + gamma * (1 - term[t]) * v_next[t] - v[t]
@@ -179,6 +181,55 @@ def test_cost_advantage_against_a_plain_loop():
     got = lyapunov.lagrangian_advantage(jnp.asarray(adv_r), adv_c[:, 0], jnp.float32(3.0))
     np.testing.assert_allclose(np.asarray(got), (adv_r - 3.0 * want) / 4.0, rtol=1e-5,
                                atol=1e-6)
+
+
+def test_cost_advantage_repeats_the_terminal_cost():
+    """terminal_cost="repeat": a termination bootstraps from the absorbing state's value
+    C_term / (1 - gamma), by hand; the advantage still stops at the episode's end."""
+    rng = np.random.default_rng(1)
+    t_len, gamma, lam_gae = 10, 0.9, 0.95
+    c, v, v_next = (np.abs(rng.normal(size=t_len)) for _ in range(3))
+    term = np.zeros(t_len)
+    term[3] = 1.0
+    done = term.copy()
+    done[7] = 1.0  # a truncation: bootstrap from V^C as usual
+    args = [jnp.asarray(x, jnp.float32)[:, None] for x in (c, v, v_next, term, done)]
+    adv_c, target = lyapunov.cost_advantage(*args, gamma, lam_gae)
+    want, acc = np.zeros(t_len), 0.0
+    for t in reversed(range(t_len)):
+        nxt = c[t] / (1 - gamma) if term[t] else v_next[t]
+        delta = c[t] + gamma * nxt - v[t]
+        acc = delta + gamma * lam_gae * (1 - done[t]) * acc
+        want[t] = acc
+    np.testing.assert_allclose(np.asarray(adv_c)[:, 0], want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(target)[:, 0], want + v, rtol=1e-5, atol=1e-5)
+    # the terminal step's target is the absorbing value itself
+    assert float(target[3, 0]) == pytest.approx(c[3] / (1 - gamma), rel=1e-5)
+
+
+def test_falling_outside_the_bound_is_dearer_than_returning_under_repeat():
+    """Why "zero" is wrong: a plant at C = 0.5 that falls at once has a lower discounted
+    cost than one that returns inside the bound over 20 steps; with the terminal cost
+    repeated it has a higher one (exact values, V^C = 0 everywhere: one-step TD, lam 0)."""
+    gamma, t_len = 0.99, 30
+    fall_c = np.zeros(t_len)
+    fall_c[0] = 0.5
+    fall_term = np.zeros(t_len)
+    fall_term[0] = 1.0
+    back_c = np.concatenate([np.linspace(0.5, 0.0, 20), np.zeros(t_len - 20)])
+    zeros = np.zeros(t_len)
+
+    def cost_to_go(c, term, form):
+        a = [jnp.asarray(x, jnp.float32)[:, None] for x in (c, zeros, zeros, term, term)]
+        # lam = 1 with zero values: the advantage is the discounted cost of the episode
+        return float(lyapunov.cost_advantage(*a, gamma, 1.0, terminal_cost=form)[0][0, 0])
+
+    back = cost_to_go(back_c, zeros, "zero")
+    assert back == pytest.approx(sum(gamma ** k * x for k, x in enumerate(back_c)), rel=1e-5)
+    assert cost_to_go(fall_c, fall_term, "zero") < back  # the fall looks cheap
+    assert cost_to_go(fall_c, fall_term, "repeat") == pytest.approx(0.5 / (1 - gamma),
+                                                                       rel=1e-5)
+    assert cost_to_go(fall_c, fall_term, "repeat") > back
 
 
 def test_paper_direct_target_has_no_gradient_in_u_on_cartpole():

@@ -17,7 +17,9 @@ from jaxcsdac.train.run import resolve_config
      ({"hidden": [64, 0]}, "hidden"), ({"lambda_init": 0.0}, "lambda_init"),
      ({"total_env_steps": 10}, "total_env_steps"), ({"seed": -1}, "seed"),
      ({"resume": "yes"}, "resume"), ({"num_subcarriers": 0}, "num_subcarriers"),
-     ({"learning_rate": 0}, "learning_rate"), ({"normalize_obs": 1}, "normalize_obs")],
+     ({"learning_rate": 0}, "learning_rate"), ({"normalize_obs": 1}, "normalize_obs"),
+     ({"terminal_cost": "free"}, "terminal_cost"),
+     ({"lyapunov_discount": 1.0}, "terminal_cost")],
 )
 def test_bad_value_names_the_key(flat, key):
     with pytest.raises(ConfigError, match=key) as e:
