@@ -59,10 +59,11 @@ class AgentConfig:
     # Gamma_C's target in the paper/reparam forms: "cost" C(s,a), or "discounted"
     lyapunov_target: str = "cost"
     lyapunov_discount: float = 0.99  # gamma of the discounted cost (the cost critic's)
-    # the cost critic after a termination: "repeat" (the terminal state absorbs, its cost
-    # repeated forever: a fall is expensive) or "zero" (no cost after it: a fall ends the
-    # cost, so under lambda a plant outside the bound is paid to fall)
-    terminal_cost: str = "repeat"
+    # the cost critic after a termination: "zero" (nothing after it, as for the reward) or
+    # "repeat" (an absorbing state, its cost repeated: C / (1 - gamma_C)); "repeat" makes a
+    # fall outside the bound dear, but measured it drove lambda to 3-9 and failed 234 of
+    # 250 cart-pole test episodes (docs/stability.md)
+    terminal_cost: str = "zero"
     lambda_init: float = 1.0
     lambda_lr: float = 0.05  # paper form: dual ascent on Delta, in log space
     lambda_ki: float = 0.05  # contraction form: the PI's integral gain, per iteration

@@ -154,13 +154,14 @@ def pi_step(m: Multiplier, e: jax.Array, count: jax.Array, ki: float, kp: float,
 
 def cost_advantage(cost: jax.Array, values: jax.Array, next_values: jax.Array,
                    terminated: jax.Array, done: jax.Array, discount: float, gae_lambda: float,
-                   terminal_cost: str = "repeat") -> tuple[jax.Array, jax.Array]:
+                   terminal_cost: str = "zero") -> tuple[jax.Array, jax.Array]:
     """A^C and Gamma_C's target by GAE on the cost, all (T, B).
 
     ``terminal_cost="repeat"``: a termination leads to an absorbing state whose cost C stays
     forever, worth C / (1 - gamma_C), as the contraction estimate's window holds the
-    terminal cost repeated. ``"zero"``: nothing after a termination, as for the reward;
-    then a plant outside the bound escapes its cost by falling, and lambda pays it to.
+    terminal cost repeated. ``"zero"``: nothing after a termination, as for the reward (a
+    plant outside the bound escapes its cost by falling; the reward's lost future is what
+    forbids that).
     """
     if terminal_cost == "zero":
         return gae(cost, values, next_values, terminated, done, discount, gae_lambda)

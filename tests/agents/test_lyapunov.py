@@ -194,7 +194,7 @@ def test_cost_advantage_repeats_the_terminal_cost():
     done = term.copy()
     done[7] = 1.0  # a truncation: bootstrap from V^C as usual
     args = [jnp.asarray(x, jnp.float32)[:, None] for x in (c, v, v_next, term, done)]
-    adv_c, target = lyapunov.cost_advantage(*args, gamma, lam_gae)
+    adv_c, target = lyapunov.cost_advantage(*args, gamma, lam_gae, terminal_cost="repeat")
     want, acc = np.zeros(t_len), 0.0
     for t in reversed(range(t_len)):
         nxt = c[t] / (1 - gamma) if term[t] else v_next[t]
@@ -208,9 +208,10 @@ def test_cost_advantage_repeats_the_terminal_cost():
 
 
 def test_falling_outside_the_bound_is_dearer_than_returning_under_repeat():
-    """Why "zero" is wrong: a plant at C = 0.5 that falls at once has a lower discounted
-    cost than one that returns inside the bound over 20 steps; with the terminal cost
-    repeated it has a higher one (exact values, V^C = 0 everywhere: one-step TD, lam 0)."""
+    """The two forms on a fall outside the bound: under "zero" a plant at C = 0.5 that
+    falls at once has a lower discounted cost than one that returns inside the bound over
+    20 steps; with the terminal cost repeated it has a higher one (exact values: V^C = 0
+    everywhere and GAE lambda 1, so the advantage is the episode's discounted cost)."""
     gamma, t_len = 0.99, 30
     fall_c = np.zeros(t_len)
     fall_c[0] = 0.5
