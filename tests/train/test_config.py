@@ -37,7 +37,7 @@ def test_a_key_of_the_other_env_says_whose_it_is(env, key, owner):
 def test_env_defaults_and_round_trip():
     cfg = resolve_config({"env": "cartpole", "mu1": 0.5, "num_embb_users": 4})
     assert cfg.num_envs == 256 and cfg.mu1 == 0.5
-    assert cfg.env_kwargs == {"num_embb_users": 4, "displaced_fraction": 0.25}  # conf + CLI
+    assert cfg.env_kwargs == {"num_embb_users": 4, "displaced_fraction": 0.35}  # conf + CLI
     again = TrainConfig.from_flat(cfg.to_flat())
     assert again == cfg
 
