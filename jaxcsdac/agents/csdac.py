@@ -59,7 +59,8 @@ class AgentConfig:
     # Gamma_C's target in the paper/reparam forms: "cost" C(s,a), or "discounted"
     lyapunov_target: str = "cost"
     lyapunov_discount: float = 0.99  # gamma of the discounted cost (the cost critic's)
-    # the cost critic after a termination: "zero" (nothing after it, as for the reward) or
+    # the cost critic after a termination (contraction form, advantage gradient; the
+    # paper/reparam targets are unaffected): "zero" (nothing after it, as for the reward) or
     # "repeat" (an absorbing state, its cost repeated: C / (1 - gamma_C)); "repeat" makes a
     # fall outside the bound dear, but measured it drove lambda to 3-9 and failed 234 of
     # 250 cart-pole test episodes (docs/stability.md)
