@@ -71,6 +71,11 @@ class AgentConfig:
     lambda_kp: float = 0.1  # and its proportional gain on the moving average of e
     lambda_ema: float = 0.1  # that average's rate
     lambda_min_samples: int = 32  # no lambda step while Lambda holds fewer samples
+    # contraction form: lambda held at lambda_init for this fraction of the run's first
+    # iterations; while the policy has not learned its task, e measures that, not a trade-off
+    # the multiplier should price, and the integral it winds up takes the rest of the run to
+    # unwind (docs/stability.md)
+    lambda_delay: float = 0.0
     lambda_max: float = 10.0
     periodic: bool = False  # beta = 1 at every step (the time-triggered baseline)
     # pi_H0 sees beta[k-1] (the paper's S^H0); false hides it from the trigger, which then
@@ -81,6 +86,11 @@ class AgentConfig:
     # probability; a way out of the passive trap (pi_L0 learns only where beta = 1). The
     # test episodes use pi_H0 itself. 0: the paper's sampling
     send_floor: float = 0.0
+    # a warm start for the trigger: the floor begins at send_floor_start and falls linearly
+    # to send_floor over the first send_floor_decay of the run's iterations, so that pi_L0
+    # learns on sent inputs before pi_H0 may stop sending (the passive trap). 0: no warm start
+    send_floor_start: float = 0.0
+    send_floor_decay: float = 0.0
     power_init: float = 0.6  # initial mean unit power level (0.6: about +2 dBm)
     u_log_std: float = -0.5
     power_log_std: float = -3.0
@@ -191,12 +201,29 @@ class CSDACAgent:
             obs0 = obs0.at[..., col].set(0.0)
         return self.nets.base_policy.apply(params["pi_h0"], obs0)
 
-    def behaviour_trigger_logits(self, logits0: jax.Array) -> jax.Array:
-        """The logits beta is drawn from during collection: pi_H0's, or with ``send_floor``
-        f the mixture P(beta = 1) = f + (1 - f) pi_H0(1) (log-probabilities, (..., 2))."""
-        f = self.cfg.send_floor
-        if f == 0.0:
+    @property
+    def floored(self) -> bool:
+        """True when collection draws beta from a send floor at some point of the run."""
+        return self.cfg.send_floor > 0.0 or (self.cfg.send_floor_start > 0.0
+                                             and self.cfg.send_floor_decay > 0.0)
+
+    def send_floor_at(self, progress: jax.Array) -> jax.Array:
+        """The send floor at ``progress`` = iteration / iterations in [0, 1): send_floor_start
+        falling linearly to send_floor over the first send_floor_decay of the run."""
+        cfg = self.cfg
+        end = jnp.float32(cfg.send_floor)
+        if cfg.send_floor_decay == 0.0:
+            return end
+        left = jnp.clip(1.0 - progress / cfg.send_floor_decay, 0.0, 1.0)
+        return end + (jnp.float32(cfg.send_floor_start) - end) * left
+
+    def behaviour_trigger_logits(self, logits0: jax.Array, floor=None) -> jax.Array:
+        """The logits beta is drawn from during collection: pi_H0's, or with a send floor f
+        (``floor``, else ``send_floor``) the mixture P(beta = 1) = f + (1 - f) pi_H0(1)
+        (log-probabilities, (..., 2))."""
+        if not self.floored:
             return logits0
+        f = jnp.float32(self.cfg.send_floor) if floor is None else floor
         logp = jax.nn.log_softmax(logits0)
         return jnp.stack([jnp.log1p(-f) + logp[..., 0],
                           jnp.logaddexp(jnp.log(f), jnp.log1p(-f) + logp[..., 1])], -1)
@@ -256,11 +283,11 @@ class CSDACAgent:
         return (assign < self.sizes.num_users).astype(jnp.float32)
 
     def act(self, params: dict, obs0: jax.Array, obs1: jax.Array, key: jax.Array,
-            deterministic: bool = False) -> Decision:
+            deterministic: bool = False, floor=None) -> Decision:
         """The cascade for one env (vmap it): beta, then u, then A given beta, then P, with
         the four critics' values at this state."""
-        return self.with_values(params, self.decide(params, obs0, obs1, key, deterministic),
-                                obs0, obs1)
+        dec = self.decide(params, obs0, obs1, key, deterministic, floor)
+        return self.with_values(params, dec, obs0, obs1)
 
     def with_values(self, params: dict, dec: Decision, obs0: jax.Array, obs1: jax.Array
                     ) -> Decision:
@@ -274,8 +301,9 @@ class CSDACAgent:
                            v_l1=self.power_value(params, obs1_full, dec.assign))
 
     def decide(self, params: dict, obs0: jax.Array, obs1: jax.Array, key: jax.Array,
-               deterministic: bool = False) -> Decision:
-        """``act`` without the critics (their fields 0): what acting needs."""
+               deterministic: bool = False, floor=None) -> Decision:
+        """``act`` without the critics (their fields 0): what acting needs. ``floor``: the
+        send floor of collection (``send_floor_at``), ``send_floor`` when None."""
         nets = self.nets
         kb, ku, ka, kp = jax.random.split(key, 4)
         logits0 = self.trigger_logits(params, obs0)
@@ -285,7 +313,7 @@ class CSDACAgent:
         elif deterministic:
             beta = jnp.argmax(logits0).astype(jnp.int32)
         else:
-            behaviour0 = self.behaviour_trigger_logits(logits0)
+            behaviour0 = self.behaviour_trigger_logits(logits0, floor)
             beta = jax.random.categorical(kb, behaviour0).astype(jnp.int32)
         mean_u, log_std_u = nets.control_policy.apply(
             params["pi_l0"], self._control_input(obs0, beta))
@@ -449,11 +477,14 @@ class CSDACAgent:
         return jnp.exp(lyapunov.lambda_step(jnp.log(lam), delta, self.cfg.lambda_lr,
                                             self.cfg.lambda_max))
 
-    def step_multiplier(self, m: lyapunov.Multiplier, e: jax.Array, count: jax.Array
-                        ) -> lyapunov.Multiplier:
-        """The contraction form's PI step of lambda on this rollout's e."""
+    def step_multiplier(self, m: lyapunov.Multiplier, e: jax.Array, count: jax.Array,
+                        progress=None) -> lyapunov.Multiplier:
+        """The contraction form's PI step of lambda on this rollout's e; none before
+        ``lambda_delay`` of the run (``progress`` = iteration / iterations)."""
         cfg = self.cfg
         if not cfg.lyapunov or cfg.lyapunov_form != "contraction":
             return m
+        if cfg.lambda_delay > 0.0 and progress is not None:
+            count = jnp.where(progress >= cfg.lambda_delay, count, 0.0)
         return lyapunov.pi_step(m, e, count, cfg.lambda_ki, cfg.lambda_kp, cfg.lambda_ema,
                                 cfg.lambda_max, cfg.lambda_min_samples)

@@ -161,14 +161,21 @@ register_specs(AgentConfig, {
     "lambda_kp": Spec(ge=0.0),
     "lambda_ema": Spec(gt=0.0, le=1.0),
     "lambda_min_samples": Spec(ge=1),
+    "lambda_delay": Spec(ge=0.0, lt=1.0),
     "lambda_max": Spec(gt=0.0),
     "power_init": Spec(gt=0.0, lt=1.0),
     "send_floor": Spec(ge=0.0, lt=1.0),
+    "send_floor_start": Spec(ge=0.0, lt=1.0),
+    "send_floor_decay": Spec(ge=0.0, le=1.0),
 })
 
 
 def validate_agent(cfg: AgentConfig) -> None:
     check_fields(cfg)
+    if cfg.send_floor_start > 0.0 and cfg.send_floor_decay == 0.0:
+        raise ConfigError(f"send_floor_decay: 0 leaves send_floor_start = {cfg.send_floor_start} "
+                          "unused; set the fraction of the run over which the floor falls "
+                          "to send_floor (0 < send_floor_decay <= 1)")
     if cfg.terminal_cost == "repeat" and cfg.lyapunov_discount >= 1.0:
         raise ConfigError("terminal_cost: 'repeat' needs lyapunov_discount < 1 (the terminal "
                           f"cost repeated forever sums to C / (1 - gamma)), got "

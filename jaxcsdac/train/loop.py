@@ -123,9 +123,19 @@ class Trainer:
         )
 
     # --- one iteration ---
+    def progress(self, ts: TrainState) -> jax.Array:
+        """The run's progress at this iteration, iteration / iterations in [0, 1)."""
+        return ts.iteration.astype(jnp.float32) / jnp.float32(self.num_iterations)
+
+    def send_floor(self, ts: TrainState) -> jax.Array:
+        """This iteration's send floor (the trigger's warm start, ``send_floor_at``)."""
+        return self.agent.send_floor_at(self.progress(ts))
+
     def _rollout(self, ts: TrainState, key: jax.Array):
         agent, env, n = self.agent, self.env, self.cfg.num_envs
-        act = jax.vmap(agent.decide, in_axes=(None, 0, 0, 0))
+        floor = self.send_floor(ts)
+        act = jax.vmap(lambda p, o0, o1, k: agent.decide(p, o0, o1, k, False, floor),
+                       in_axes=(None, 0, 0, 0))
 
         def step(carry, k):
             env_state, running, done_sums, done_count = carry
@@ -168,7 +178,7 @@ class Trainer:
                                                traj["done"], acfg.lyapunov_horizon)
         e, count = lyapunov.contraction_estimate(traj["constraint"], c_future, valid,
                                                  acfg.rho, acfg.alpha3)
-        return self.agent.step_multiplier(ts.multiplier, e, count), e, count
+        return self.agent.step_multiplier(ts.multiplier, e, count, self.progress(ts)), e, count
 
     def _make_batch(self, ts: TrainState, env_state: ICPSState, traj: dict, key,
                     lam: jax.Array) -> Batch:
@@ -192,7 +202,9 @@ class Trainer:
         # beta drawn from the base policy.
         o0 = self._norm0(ts, env_state.obs.base)
         o1 = self._norm1(ts, env_state.obs.first)
-        last = jax.vmap(agent.act, in_axes=(None, 0, 0, 0))(
+        floor = self.send_floor(ts)
+        last = jax.vmap(lambda p, a, b, k: agent.act(p, a, b, k, False, floor),
+                        in_axes=(None, 0, 0, 0))(
             ts.params, o0, o1, jax.random.split(key, cfg.num_envs))
         v1_next = jnp.concatenate([dec.v1[1:], last.v1[None]], 0)
         r1 = traj["r1"] * cfg.reward_scale_first
@@ -304,6 +316,7 @@ class Trainer:
             "urllc_power_w": (sc_power * to_urllc).sum(-1).mean(),
             "embb_power_w": (sc_power * to_embb).sum(-1).mean(),
             "update_rate": beta.mean(),
+            "send_floor": self.send_floor(ts),  # the trigger's warm start this iteration
             "delivery_ratio": traj["delivered"].sum() / jnp.maximum(beta.sum(), 1.0),
             "qos_ratio": traj["qos"].mean(),
             "cap_exceeded": traj["cap"].mean(),

@@ -84,6 +84,43 @@ def test_send_floor_draws_from_the_mixture_and_records_its_probability():
     np.testing.assert_array_equal(np.asarray(greedy.beta), (p_send[:64] > 0.5).astype(int))
 
 
+def test_send_floor_warm_start_falls_linearly_to_send_floor():
+    """send_floor_start 0.8 over the first 25% of the run, then send_floor 0.1: the floor
+    at a few progress points by hand, and the mixture drawn from the floor passed in."""
+    agent = CSDACAgent(SIZES, AgentConfig(hidden=(16, 16), send_floor=0.1,
+                                          send_floor_start=0.8, send_floor_decay=0.25))
+    at = [float(agent.send_floor_at(jnp.float32(p))) for p in (0.0, 0.125, 0.25, 0.6)]
+    np.testing.assert_allclose(at, [0.8, 0.45, 0.1, 0.1], rtol=1e-6)
+    logits = jnp.array([[3.0, -3.0]])
+    p1 = 1.0 / (1.0 + np.exp(6.0))
+    q = np.exp(np.asarray(jax.nn.log_softmax(
+        agent.behaviour_trigger_logits(logits, jnp.float32(0.45)))))
+    np.testing.assert_allclose(q[0, 1], 0.45 + 0.55 * p1, rtol=1e-6)
+    # a warm start that ends at send_floor = 0 is the plain draw once it is over
+    warm = CSDACAgent(SIZES, AgentConfig(hidden=(16, 16), send_floor_start=0.5,
+                                         send_floor_decay=0.5))
+    assert warm.floored and float(warm.send_floor_at(jnp.float32(0.7))) == 0.0
+    q0 = jax.nn.log_softmax(warm.behaviour_trigger_logits(logits, jnp.float32(0.0)))
+    np.testing.assert_allclose(np.asarray(q0), np.asarray(jax.nn.log_softmax(logits)),
+                               rtol=1e-6)
+    assert not CSDACAgent(SIZES, AgentConfig(hidden=(16,))).floored
+
+
+def test_lambda_delay_holds_lambda_then_steps_it():
+    """lambda_delay 0.3: before 30% of the run no PI step (lambda stays lambda_init); after
+    it one step, integral + ki e and the proportional term on e_avg, by hand."""
+    from jaxcsdac.agents.lyapunov import Multiplier
+
+    agent = CSDACAgent(SIZES, AgentConfig(hidden=(16,), lambda_delay=0.3, lambda_ki=0.05,
+                                          lambda_kp=0.1, lambda_ema=0.1))
+    m = Multiplier.create(1.0)
+    e, count = jnp.float32(0.4), jnp.float32(500)
+    held = agent.step_multiplier(m, e, count, jnp.float32(0.29))
+    assert float(held.value) == 1.0 and float(held.e_avg) == 0.0
+    stepped = agent.step_multiplier(m, e, count, jnp.float32(0.3))
+    np.testing.assert_allclose(float(stepped.value), 1.0 + 0.05 * 0.4 + 0.1 * 0.04, rtol=1e-6)
+
+
 def test_periodic_always_updates():
     agent = CSDACAgent(SIZES, AgentConfig(hidden=(16,), periodic=True))
     _, _, dec = decisions(agent, agent.init(jax.random.PRNGKey(0)))

@@ -19,7 +19,10 @@ from jaxcsdac.train.run import resolve_config
      ({"resume": "yes"}, "resume"), ({"num_subcarriers": 0}, "num_subcarriers"),
      ({"learning_rate": 0}, "learning_rate"), ({"normalize_obs": 1}, "normalize_obs"),
      ({"terminal_cost": "free"}, "terminal_cost"),
-     ({"lyapunov_discount": 1.0, "terminal_cost": "repeat"}, "terminal_cost")],
+     ({"lyapunov_discount": 1.0, "terminal_cost": "repeat"}, "terminal_cost"),
+     ({"send_floor_start": 1.0}, "send_floor_start"),
+     ({"send_floor_start": 0.5, "send_floor_decay": 0.0}, "send_floor_decay"),
+     ({"send_floor_decay": 1.5}, "send_floor_decay")],
 )
 def test_bad_value_names_the_key(flat, key):
     with pytest.raises(ConfigError, match=key) as e:

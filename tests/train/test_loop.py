@@ -96,6 +96,19 @@ def test_metrics_have_the_documented_keys(trainer):
         assert key in shapes
 
 
+@pytest.mark.timeout(600)
+def test_the_trigger_warm_start_sends_in_collection_and_falls_away():
+    """send_floor_start = 0.99 over half the run: the first iteration's rollout sends at
+    least 99% of the time and logs that floor; past the warm start the floor is 0."""
+    warm = make_train(resolve_config({**TINY, "send_floor_start": 0.99,
+                                      "send_floor_decay": 0.5}))
+    _, m = jax.jit(warm.run, static_argnums=1)(warm.init(jax.random.PRNGKey(3)),
+                                               warm.num_iterations)
+    assert float(m["update_rate"][0]) >= 0.98
+    np.testing.assert_allclose(float(m["send_floor"][0]), 0.99, rtol=1e-6)
+    assert float(m["send_floor"][-1]) == 0.0
+
+
 def test_power_credit_is_the_subcarrier_reward_of_each_step(trainer):
     """pi_L1's per-sub-carrier target: ofdma.subcarrier_reward of each (step, env) of the
     rollout on the first module's reward scale, recomputed here in a plain loop."""
