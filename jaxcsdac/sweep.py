@@ -45,6 +45,7 @@ from jaxcsdac.train.grid import (
     check_grid_resume,
     grid_mesh,
     grid_points,
+    resumed_batch_layout,
     sharded,
     train_batch,
 )
@@ -142,6 +143,8 @@ def grid_run(cfg: TrainConfig, grid: GridConfig,
     mesh = grid_mesh(grid.devices)
     ndev = mesh.devices.size
     batch = batch_layout(len(points), grid, ndev)
+    if cfg.resume and cfg.run_dir:
+        batch = resumed_batch_layout(cfg.run_dir, batch, ndev)
     group = jax.process_count()
     if group > 1:
         if not cfg.run_dir:

@@ -94,6 +94,32 @@ def test_two_host_devices_give_the_same_points(one_device_grid, tmp_path):
             np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-6, err_msg=k)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_grid_trained_on_two_host_devices_resumes_and_loads_on_one(tmp_path):
+    """3 seeds on 2 host devices train as one batch of 4 slots (the last point repeated);
+    resumed in this 1-device process the grid keeps that layout, so its timing.json and
+    every point's checkpoint still load (they were refused as unreadable before)."""
+    from jaxcsdac.train.grid import load_grid_point
+
+    run_dir = str(tmp_path / "two")
+    args = [f"{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in TINY.items()]
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                     if "host_platform_device_count" not in f)
+    res = subprocess.run([sys.executable, "-m", "jaxcsdac.train", *args, f"run_dir={run_dir}",
+                          "grid.seeds=3", "grid.devices=2"], env={**os.environ, "XLA_FLAGS": flags},
+                         capture_output=True, text=True, timeout=800)
+    assert res.returncode == 0, res.stderr[-2000:]
+    before = point_rows(run_dir)
+    grid_run(resolve_config(dict(TINY, run_dir=run_dir, resume=True)),
+             GridConfig.from_flat({"seeds": 3}))
+    with open(os.path.join(run_dir, "timing.json")) as f:
+        assert json.load(f)["batch_size"] == 4
+    assert point_rows(run_dir) == before
+    _, ts, step = load_grid_point(run_dir, 2)
+    assert step > 0 and int(ts.iteration) == step
+
+
 # --- the same grid as 2 processes on this machine (grid.processes=2) ---
 def grid_command(run_dir, **train):
     args = [f"{k}={json.dumps(v) if isinstance(v, list) else v}"

@@ -272,6 +272,34 @@ def batch_layout(num_points: int, grid: GridConfig, devices: int) -> int:
     return devices * math.ceil(batch / devices)
 
 
+def trained_batch_size(run_dir: str) -> int | None:
+    """The points per batch a grid folder's batches were trained with: timing.json's, else
+    the slots in its first batch's metrics log (an interrupted grid); None for no batch."""
+    folder = RunFolder(run_dir)
+    if os.path.exists(folder.timing):
+        return int(folder.read_json(folder.timing)["batch_size"])
+    first = folder.batch(0)
+    if not os.path.exists(os.path.join(first.path, "metrics.jsonl")):
+        return None
+    slots = {r["slot"] for r in read_metrics(first.path)}
+    return max(slots) + 1 if slots else None
+
+
+def resumed_batch_layout(run_dir: str, batch: int, devices: int) -> int:
+    """The points per batch for resuming the grid in ``run_dir`` on ``devices`` devices: the
+    layout its batches were trained with (their checkpoints hold that many slots), which
+    may differ from ``batch`` when the device count did (the train CLI asks for one host
+    device per core). A layout the devices cannot split is refused, before compiling."""
+    old = trained_batch_size(run_dir)
+    if old is None or old == batch:
+        return batch
+    if old % devices:
+        raise ConfigError(f"resume: the grid in {run_dir!r} was trained in batches of {old} "
+                          f"points, which {devices} devices cannot split; resume it with "
+                          f"grid.devices set to a divisor of {old}")
+    return old
+
+
 def train_batch(programs: GridPrograms, cfg: TrainConfig, points: list[GridPoint],
                 idx: list[int], folder: RunFolder,
                 on_chunk: Callable[[int, float, list[dict]], None] | None = None):
@@ -350,8 +378,10 @@ def request_host_devices(devices: int) -> None:
 
 def _batch_size(run_dir: str) -> int:
     """The points per batch a grid run folder was trained with."""
-    folder = RunFolder(run_dir)
-    return folder.read_json(folder.timing)["batch_size"]
+    batch = trained_batch_size(run_dir)
+    if batch is None:
+        raise ConfigError(f"run_dir: {run_dir!r} holds no trained grid batch")
+    return batch
 
 
 def point_metrics(run_dir: str, point: int = 0) -> list[dict]:
@@ -382,6 +412,7 @@ def load_grid_point(run_dir: str, point: int) -> tuple[Trainer, TrainState, int]
 
 
 __all__ = ["GridConfig", "GridPoint", "GridPrograms", "batch_layout", "check_grid_resume",
+           "resumed_batch_layout", "trained_batch_size",
            "default_host_devices", "grid_mesh", "grid_points", "load_grid_point",
            "point_inputs", "point_metrics", "request_host_devices", "sharded",
            "split_grid_overrides", "train_batch", "train_grid_batch"]

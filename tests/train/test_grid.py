@@ -17,6 +17,7 @@ from jaxcsdac.train.grid import (
     GridPrograms,
     grid_mesh,
     grid_points,
+    resumed_batch_layout,
     split_grid_overrides,
     train_grid_batch,
 )
@@ -97,3 +98,26 @@ def test_split_grid_overrides():
     assert split_grid_overrides({"env": "ant"}) == ({"env": "ant"}, None)
     with pytest.raises(ConfigError):
         split_grid_overrides({"grid": 3})
+
+
+def test_a_resumed_grid_keeps_the_layout_its_batches_were_trained_with(tmp_path):
+    """Trained in batches of 6 (5 points padded for 2 host devices), resumed on 1 device:
+    the batches of 6 again (their checkpoints hold 6 slots); on 4 devices, refused in one
+    line; an interrupted grid's layout read from its first batch's slots; no grid: as asked."""
+    import json
+    import os
+
+    run_dir = str(tmp_path / "grid")
+    assert resumed_batch_layout(run_dir, 5, 1) == 5
+    first = os.path.join(run_dir, "batches", "0000")
+    os.makedirs(first)
+    with open(os.path.join(first, "metrics.jsonl"), "w") as f:
+        f.writelines(json.dumps({"iteration": 1, "slot": s}) + "\n" for s in range(6))
+    assert resumed_batch_layout(run_dir, 5, 1) == 6
+    with open(os.path.join(run_dir, "timing.json"), "w") as f:
+        json.dump({"batch_size": 6}, f)
+    assert resumed_batch_layout(run_dir, 5, 1) == 6
+    assert resumed_batch_layout(run_dir, 6, 2) == 6
+    with pytest.raises(ConfigError, match="batches of 6 points, which 4 devices") as e:
+        resumed_batch_layout(run_dir, 8, 4)
+    assert "\n" not in str(e.value)
