@@ -179,6 +179,12 @@ class CSDACAgent:
                 and self.cfg.lyapunov_gradient == "advantage")
 
     @property
+    def initial_lambda(self) -> float:
+        """lambda at the start: lambda_init, or 0 for the unconstrained ablation
+        (``lyapunov=false``), where no step moves it and every term it weights vanishes."""
+        return self.cfg.lambda_init if self.cfg.lyapunov else 0.0
+
+    @property
     def subcarrier_credit(self) -> bool:
         """True when pi_L1 learns from per-sub-carrier advantages against V^L1."""
         return self.cfg.power_advantage == "subcarrier"

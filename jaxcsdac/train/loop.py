@@ -113,7 +113,7 @@ class Trainer:
         return TrainState(
             params=params,
             opt_state=self._optimizer().init(params),
-            multiplier=lyapunov.Multiplier.create(self.agent.cfg.lambda_init),
+            multiplier=lyapunov.Multiplier.create(self.agent.initial_lambda),
             obs0_stats=RunningStats.create(self.env.base_obs_size),
             obs1_stats=RunningStats.create(self.env.first_obs_size),
             env_state=env_state,
@@ -322,7 +322,7 @@ class Trainer:
             "cap_exceeded": traj["cap"].mean(),
             "constraint": traj["constraint"].mean(),
             "state_finite": jnp.isfinite(traj["raw0"]).all().astype(jnp.float32),
-            "lambda": lam if self.agent.cfg.lyapunov else jnp.float32(0),
+            "lambda": lam,
             "contraction_e": e,  # the decrease estimate of this rollout (all forms)
             "lambda_samples": e_count,  # its samples in Lambda
             **diag,

@@ -109,6 +109,26 @@ def test_the_trigger_warm_start_sends_in_collection_and_falls_away():
     assert float(m["send_floor"][-1]) == 0.0
 
 
+def test_the_unconstrained_ablation_trains_on_the_reward_advantage_alone():
+    """lyapunov=false: lambda is 0 from the start, so the base actors' advantage is R^0's
+    GAE advantage, not the Lagrangian's (A_r - lambda A^C) / (1 + lambda) at lambda_init
+    (which it was, lambda held at 1, while the metric said 0)."""
+    from jaxcsdac.agents import ppo
+
+    free = make_train(resolve_config({**TINY, "lyapunov": False}))
+    ts = free.init(jax.random.PRNGKey(5))
+    assert float(ts.multiplier.value) == 0.0
+    (env_state, *_), traj = free._rollout(ts, jax.random.PRNGKey(6))
+    batch = free._make_batch(ts, env_state, traj, jax.random.PRNGKey(7), ts.multiplier.value)
+    dec, cfg = traj["dec"], free.cfg
+    adv, _ = ppo.gae(traj["r0"] * cfg.reward_scale_base, dec.v0, traj["v0_next"],
+                     traj["terminated"], traj["done"], cfg.gamma, cfg.gae_lambda)
+    np.testing.assert_allclose(np.asarray(batch.adv0), np.asarray(adv).reshape(-1),
+                               rtol=1e-5, atol=1e-6)
+    _, m = jax.jit(free.run, static_argnums=1)(ts, 2)
+    assert float(np.abs(np.asarray(m["lambda"])).max()) == 0.0
+
+
 def test_power_credit_is_the_subcarrier_reward_of_each_step(trainer):
     """pi_L1's per-sub-carrier target: ofdma.subcarrier_reward of each (step, env) of the
     rollout on the first module's reward scale, recomputed here in a plain loop."""
