@@ -484,13 +484,13 @@ class CSDACAgent:
                                             self.cfg.lambda_max))
 
     def step_multiplier(self, m: lyapunov.Multiplier, e: jax.Array, count: jax.Array,
-                        progress=None) -> lyapunov.Multiplier:
+                        progress: jax.Array) -> lyapunov.Multiplier:
         """The contraction form's PI step of lambda on this rollout's e; none before
         ``lambda_delay`` of the run (``progress`` = iteration / iterations)."""
         cfg = self.cfg
         if not cfg.lyapunov or cfg.lyapunov_form != "contraction":
             return m
-        if cfg.lambda_delay > 0.0 and progress is not None:
+        if cfg.lambda_delay > 0.0:
             count = jnp.where(progress >= cfg.lambda_delay, count, 0.0)
         return lyapunov.pi_step(m, e, count, cfg.lambda_ki, cfg.lambda_kp, cfg.lambda_ema,
                                 cfg.lambda_max, cfg.lambda_min_samples)
