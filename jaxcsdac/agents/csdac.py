@@ -101,6 +101,10 @@ class AgentConfig:
     # "shared" (R^1's GAE advantage, the paper's)
     power_advantage: str = "subcarrier"
     power_db_cost: float = 0.01  # the per-sub-carrier reward's price of one dB of power
+    # the per-sub-carrier pi_L1 learns a target SNR, and its mean power is that less the
+    # sub-carrier's gain (channel inversion): a user's need is then one level at every
+    # distance. false: it learns the power level itself
+    power_inversion: bool = False
     # pi_H1 gives no sub-carrier to a URLLC user at beta = 0: with no packet to carry that
     # choice is dominated (the allocator never makes it), and masked it need not be learned
     mask_idle_urllc: bool = True
@@ -169,7 +173,8 @@ class CSDACAgent:
                                   cfg.power_log_std, cost_critic=self.cost_critic,
                                   power_policy=cfg.power_policy,
                                   power_baseline=self.subcarrier_credit,
-                                  power_hidden=cfg.power_hidden)
+                                  power_hidden=cfg.power_hidden,
+                                  power_inversion=cfg.power_inversion)
 
     @property
     def cost_critic(self) -> bool:

@@ -103,12 +103,19 @@ class SubcarrierPowerPolicy(nn.Module):
     A user's power need is a function of its own gain only (no interference between
     sub-carriers, SPEC section 4), so the shared map learns one threshold curve that every
     sub-carrier reuses, instead of a gather from a one-hot inside a joint MLP.
-    x: (..., J, D); assign: (..., J) -> mean (..., J) in [0, 1], log_std (..., J)."""
+
+    With ``inversion_slope`` > 0 the MLP's output is read as a target SNR level and the
+    mean is that level less ``inversion_slope`` x the gain feature (channel inversion): the
+    minimum power of a rate is the rate's SNR over the gain, so a user's need is then one
+    constant, the same at every distance, instead of a line the MLP must find.
+    x: (..., J, D), the gain feature at x[..., -2]; assign: (..., J) -> mean (..., J),
+    in [0, 1] without inversion, log_std (..., J)."""
 
     hidden: Sequence[int]
     num_users: int
     init_mean: float = 0.6
     init_log_std: float = -3.0
+    inversion_slope: float = 0.0
 
     @nn.compact
     def __call__(self, x, assign):
@@ -116,7 +123,7 @@ class SubcarrierPowerPolicy(nn.Module):
         raw = MLP(self.hidden, 1, out_scale=0.01, out_bias=bias)(x)[..., 0]
         log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
                              (self.num_users + 1,))
-        return nn.sigmoid(raw), log_std[assign]
+        return nn.sigmoid(raw) - self.inversion_slope * x[..., -2], log_std[assign]
 
 
 class SubcarrierValue(nn.Module):
@@ -144,6 +151,9 @@ class NetworkSizes:
     num_subcarriers: int
     channel_features: int = 0
     num_urllc: int = 1  # users 0..num_urllc-1 are URLLC (the actuator gateways)
+    # the unit power level's change that keeps the SNR when the gain feature rises by one
+    # (the env's ``inversion_slope``; a scale, not a size, but what channel inversion needs)
+    inversion_slope: float = 0.0
 
     def __post_init__(self):
         if not 0 <= self.num_urllc <= self.num_users:
@@ -169,7 +179,7 @@ class CSDACNetworks:
     def __init__(self, sizes: NetworkSizes, hidden: Sequence[int], power_init: float,
                  u_log_std: float, power_log_std: float, cost_critic: bool = False,
                  power_policy: str = "subcarrier", power_baseline: bool = True,
-                 power_hidden: Sequence[int] = (32, 32)):
+                 power_hidden: Sequence[int] = (32, 32), power_inversion: bool = False):
         self.sizes = sizes
         hidden = tuple(hidden)
         j, n = sizes.num_subcarriers, sizes.num_users
@@ -180,8 +190,9 @@ class CSDACNetworks:
         self.subcarrier_policy = SubcarrierPolicy(hidden, j, n)
         self.power_policy_kind = power_policy
         if power_policy == "subcarrier":
+            slope = sizes.inversion_slope if power_inversion else 0.0
             self.power_policy = SubcarrierPowerPolicy(tuple(power_hidden), n, power_init,
-                                                      power_log_std)
+                                                      power_log_std, inversion_slope=slope)
         else:
             self.power_policy = GaussianHead(hidden, j, low=0.0, high=1.0,
                                              init_mean=power_init, init_log_std=power_log_std)

@@ -18,6 +18,7 @@ The weights mu1..mu3 travel in the state (traced), so a grid can vmap over them.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import jax
@@ -27,6 +28,11 @@ from flax import struct
 from jaxcsdac.config import check_fields, param
 from jaxcsdac.envs import ofdma
 from jaxcsdac.envs.plant import Plant
+
+# The first obs' gain feature per user: (10 log10(g / N0) - 40 dB) / 20 dB, O(1) over the
+# cell (g the channel's power gain, N0 the noise power).
+GAIN_FEATURE_OFFSET_DB = 40.0
+GAIN_FEATURE_DB = 20.0
 
 
 @struct.dataclass
@@ -206,6 +212,16 @@ class ICPSEnv:
         return n * j if self.params.rayleigh_fading else n
 
     @property
+    def inversion_slope(self) -> float:
+        """The change of the unit power level (``ofdma.power_from_unit``) that keeps a
+        sub-carrier's SNR constant when its user's gain feature rises by one: channel
+        inversion's slope, GAIN_FEATURE_DB over the power range in dB (0 without features)."""
+        if self.channel_feature_size == 0:
+            return 0.0
+        p = self.params
+        return GAIN_FEATURE_DB / (10.0 * math.log10(p.max_power_w / p.min_power_w))
+
+    @property
     def episode_length(self) -> int:
         return self.cfg.episode_length
 
@@ -216,8 +232,9 @@ class ICPSEnv:
         g = ofdma.channel_gains(channel, self.params)
         if not self.params.rayleigh_fading:
             g = g[:, 0]
-        # log10 of the SNR per watt: ~3 (50 m) to ~5 (10 m); scaled to O(1).
-        return (jnp.log10(g.reshape(-1) / self.params.noise_w) - 4.0) / 2.0
+        # the SNR per watt in dB: ~30 (50 m) to ~50 (10 m); scaled to O(1).
+        snr_db = 10.0 * jnp.log10(g.reshape(-1) / self.params.noise_w)
+        return (snr_db - GAIN_FEATURE_OFFSET_DB) / GAIN_FEATURE_DB
 
     def _observe(self, plant_obs, prev_beta, u_held, qos, prev_assign, channel) -> ICPSObs:
         base = jnp.concatenate([plant_obs, prev_beta[None], u_held])

@@ -176,6 +176,10 @@ def validate_agent(cfg: AgentConfig) -> None:
         raise ConfigError(f"send_floor_decay: 0 leaves send_floor_start = {cfg.send_floor_start} "
                           "unused; set the fraction of the run over which the floor falls "
                           "to send_floor (0 < send_floor_decay <= 1)")
+    if cfg.power_inversion and cfg.power_policy != "subcarrier":
+        raise ConfigError(f"power_inversion: needs power_policy=subcarrier (the per-sub-carrier "
+                          f"pi_L1 reads each sub-carrier's gain), got power_policy="
+                          f"{cfg.power_policy}")
     if cfg.terminal_cost == "repeat" and cfg.lyapunov_discount >= 1.0:
         raise ConfigError("terminal_cost: 'repeat' needs lyapunov_discount < 1 (the terminal "
                           f"cost repeated forever sums to C / (1 - gamma)), got "

@@ -366,6 +366,7 @@ def make_train(config: TrainConfig | dict) -> Trainer:
         base_obs=env.base_obs_size, control=env.control_size, first_obs=env.first_obs_size,
         num_users=env.num_users, num_subcarriers=env.num_subcarriers,
         channel_features=env.channel_feature_size, num_urllc=env.params.num_urllc,
+        inversion_slope=env.inversion_slope,
     )
     return Trainer(cfg=cfg, env=env, agent=CSDACAgent(sizes, cfg.agent))
 

@@ -358,3 +358,40 @@ def test_no_subcarrier_for_an_idle_gateway():
         assert to_gateway[beta == 1].any()
         assert to_gateway[beta == 0].any() != masked
         assert np.isfinite(np.asarray(dec.logp_h1)).all()
+
+
+@pytest.mark.parametrize("inversion", [True, False])
+def test_channel_inversion_gives_every_distance_the_same_snr(inversion):
+    """With power_inversion and pi_L1's MLP output held constant, the mean powers given to
+    users at 10, 25 and 50 m meet them at one SNR (computed here from the path loss, in
+    float64); without it they get one power, so their SNRs span the gains' 21 dB."""
+    from jaxcsdac.envs import ofdma
+    from jaxcsdac.train.loop import make_train
+    tr = make_train({"env": "cartpole", "power_inversion": inversion})
+    env, agent = tr.env, tr.agent
+    params = agent.init(jax.random.PRNGKey(0))
+    last = max(k for k in params["pi_l1"]["params"]["MLP_0"] if k.startswith("Dense"))
+    params["pi_l1"]["params"]["MLP_0"][last]["kernel"] *= 0.0  # raw = the init bias
+    n, j = env.num_users, env.num_subcarriers
+    dist = np.full(n, 30.0)
+    dist[:3] = [10.0, 25.0, 50.0]
+    channel = ofdma.ChannelState(distance=jnp.asarray(dist, jnp.float32),
+                                 fading=jnp.ones((n, j), jnp.float32))
+    head = np.zeros(n + j * (n + 1))
+    obs = jnp.asarray(np.concatenate([head, env._channel_features(channel), [1.0]]),
+                      jnp.float32)
+    assign = jnp.asarray(list(range(3)) + [n] * (j - 3), jnp.int32)
+    mean, _ = agent.power_distribution(params, obs, assign)
+    level = np.asarray(mean, np.float64)[:3]
+    p = env.params
+    lo, hi = np.log10(p.min_power_w), np.log10(p.max_power_w)
+    power_w = 10.0 ** (lo + level * (hi - lo))
+    snr_db = 10 * np.log10(power_w * p.loss_factor * dist[:3] ** -p.path_loss_exponent
+                           / p.noise_w)
+    if inversion:
+        np.testing.assert_allclose(snr_db, snr_db[0], atol=1e-3)
+        np.testing.assert_allclose(level[0] - level[2],
+                                   -env.inversion_slope * 30 * np.log10(5.0) / 20, rtol=1e-4)
+    else:
+        np.testing.assert_allclose(level, level[0], atol=1e-6)
+        np.testing.assert_allclose(snr_db[0] - snr_db[2], 30 * np.log10(5.0), rtol=1e-4)

@@ -22,7 +22,8 @@ from jaxcsdac.train.run import resolve_config
      ({"lyapunov_discount": 1.0, "terminal_cost": "repeat"}, "terminal_cost"),
      ({"send_floor_start": 1.0}, "send_floor_start"),
      ({"send_floor_start": 0.5, "send_floor_decay": 0.0}, "send_floor_decay"),
-     ({"send_floor_decay": 1.5}, "send_floor_decay")],
+     ({"send_floor_decay": 1.5}, "send_floor_decay"),
+     ({"power_inversion": True, "power_policy": "joint"}, "power_inversion")],
 )
 def test_bad_value_names_the_key(flat, key):
     with pytest.raises(ConfigError, match=key) as e:
