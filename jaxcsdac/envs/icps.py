@@ -232,9 +232,9 @@ class ICPSEnv:
         g = ofdma.channel_gains(channel, self.params)
         if not self.params.rayleigh_fading:
             g = g[:, 0]
-        # the SNR per watt in dB: ~30 (50 m) to ~50 (10 m); scaled to O(1).
-        snr_db = 10.0 * jnp.log10(g.reshape(-1) / self.params.noise_w)
-        return (snr_db - GAIN_FEATURE_OFFSET_DB) / GAIN_FEATURE_DB
+        # log10 of the SNR per watt: ~3 (50 m) to ~5 (10 m); scaled to O(1).
+        bels = jnp.log10(g.reshape(-1) / self.params.noise_w)
+        return (bels - GAIN_FEATURE_OFFSET_DB / 10.0) / (GAIN_FEATURE_DB / 10.0)
 
     def _observe(self, plant_obs, prev_beta, u_held, qos, prev_assign, channel) -> ICPSObs:
         base = jnp.concatenate([plant_obs, prev_beta[None], u_held])
