@@ -84,15 +84,8 @@ def versions() -> dict:
 
 
 def machine() -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    from jaxcsdac.train.records import host_cpu
+    cpu = host_cpu()
     try:
         with open("/proc/meminfo") as f:
             mem_gb = int(f.readline().split()[1]) / 2**20

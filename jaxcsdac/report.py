@@ -65,9 +65,10 @@ def results_markdown(run_dir: str) -> str:
     if timing:
         # training, and (when the train CLI wrote it) the evaluation that followed it
         wall = timing["train_run_wall_s"] + timing.get("eval_wall_s", 0.0)
+        cpu = f"{timing['cpu']}, " if timing.get("cpu") else ""
         lines.append(f"Wall time of the whole command (compile, training, evaluation, "
                      f"figures): **{wall:.0f} s** on "
-                     f"{os.cpu_count()} CPU cores ({platform.machine()}, "
+                     f"{os.cpu_count()} CPU cores ({cpu}{platform.machine()}, "
                      f"{timing['backend']}, {timing['devices']} device(s)).")
     return "\n".join(lines)
 

@@ -151,6 +151,13 @@ def test_results_markdown_adds_the_recovery_line_when_tested(tmp_path):
     md = results_markdown(str(tmp_path))
     assert "UUB recovery from displaced starts: 3/4 recovered (recovery steps: max 61, " \
            "mean 30.5); 1 failed" in md
+    # the wall-time line names the CPU the run's timing.json recorded (older ones: none)
+    timing = {"train_run_wall_s": 100.0, "eval_wall_s": 20.5, "backend": "cpu", "devices": 1}
+    (tmp_path / "timing.json").write_text(json.dumps(timing))
+    assert "**120 s** on" in results_markdown(str(tmp_path))
+    assert "Some CPU" not in results_markdown(str(tmp_path))
+    (tmp_path / "timing.json").write_text(json.dumps({**timing, "cpu": "Some CPU"}))
+    assert "CPU cores (Some CPU, " in results_markdown(str(tmp_path))
 
 
 def test_power_table_pools_seeds_and_refuses_an_unaudited_run(tmp_path, capsys):

@@ -123,7 +123,10 @@ class SubcarrierPowerPolicy(nn.Module):
         raw = MLP(self.hidden, 1, out_scale=0.01, out_bias=bias)(x)[..., 0]
         log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
                              (self.num_users + 1,))
-        return nn.sigmoid(raw) - self.inversion_slope * x[..., -2], log_std[assign]
+        mean = nn.sigmoid(raw)
+        if self.inversion_slope:  # a Python branch: without inversion the program is unchanged
+            mean = mean - self.inversion_slope * x[..., -2]
+        return mean, log_std[assign]
 
 
 class SubcarrierValue(nn.Module):

@@ -7,11 +7,25 @@ from __future__ import annotations
 import json
 import math
 import os
+import platform
 
 import numpy as np
 from tensorboardX import SummaryWriter
 
 from jaxcsdac.train.run_folder import RunFolder
+
+
+def host_cpu() -> str:
+    """The CPU's model name (/proc/cpuinfo), else what ``platform`` knows: XLA's CPU code
+    depends on the instruction set, so a run's numbers belong to its CPU (docs/design.md)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def to_python(value):

@@ -19,7 +19,7 @@ from jaxcsdac.train.checkpoint import Checkpoints
 from jaxcsdac.train.config import TrainConfig
 from jaxcsdac.train.host_loop import check_finite, fixed_chunks, host_loop
 from jaxcsdac.train.loop import Trainer, TrainState, make_train
-from jaxcsdac.train.records import MetricsLog, metrics_rows
+from jaxcsdac.train.records import MetricsLog, host_cpu, metrics_rows
 from jaxcsdac.train.run_folder import RunFolder, prepare_run_folder
 
 
@@ -104,7 +104,7 @@ def train_run(cfg: TrainConfig,
         ckpt.close()
     folder.write_json(folder.timing, {
         "train_run_wall_s": time.perf_counter() - t_start, "resumed": bool(cfg.resume),
-        "backend": jax.default_backend(), "devices": jax.device_count()})
+        "backend": jax.default_backend(), "devices": jax.device_count(), "cpu": host_cpu()})
     return {"run_dir": folder.path, "trainer": trainer, "state": ts}
 
 

@@ -194,7 +194,7 @@ def test_nan_stops_the_run_naming_iteration_and_quantity(tmp_path, monkeypatch, 
         ev = json.load(f)
     assert ev["episodes"] == 3 and len(ev["per_episode"]) == 3
     with open(run_dir / "timing.json") as f:  # the command's time: training, then evaluation
-        assert set(json.load(f)) >= {"train_run_wall_s", "eval_wall_s", "resumed"}
+        assert set(json.load(f)) >= {"train_run_wall_s", "eval_wall_s", "resumed", "cpu"}
     assert set(ev["mean"]) >= {"episode_length", "updates", "delivered_updates", "violations",
                                "mean_power_w", "control_return", "network_return",
                                "qos_ratio"}
