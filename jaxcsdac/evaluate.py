@@ -40,7 +40,7 @@ Policy = Callable[[ICPSState, jax.Array], ICPSAction]
 EVAL_METRICS = ("episode_length", "updates", "delivered_updates", "violations",
                 "mean_power_w", "mean_bs_power_w", "control_return", "network_return",
                 "qos_ratio", "urllc_power_w", "embb_power_w", "reference_power_w",
-                "embb_qos_ratio", "reference_embb_qos_ratio")
+                "embb_qos_ratio", "reference_embb_qos_ratio", "mean_speed")
 # Per-step sums of the downlink audit (the allocator's minimum beside the policy's power),
 # kept in evaluation only: the per-step allocation is not worth its cost in training.
 AUDIT_FIELDS = ("urllc_energy", "embb_energy", "reference_energy", "embb_qos",

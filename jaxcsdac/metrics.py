@@ -17,7 +17,7 @@ import numpy as np
 # Per-episode sums kept for every env during training and every test episode.
 EPISODE_FIELDS = ("control_return", "base_return", "network_return", "episode_length",
                   "updates", "delivered_updates", "violations", "tx_energy", "bs_energy",
-                  "qos")
+                  "qos", "speed")
 # Per-point test metrics aggregated over seeds in a grid's grid.csv.
 GRID_METRICS = ("updates", "delivered_updates", "mean_power_w", "mean_bs_power_w",
                 "violations", "control_return", "network_return", "qos_ratio",
@@ -39,6 +39,7 @@ def episode_increments(state) -> dict:
         "tx_energy": info.tx_power,
         "bs_energy": info.total_power,
         "qos": info.qos.mean(-1),
+        "speed": info.speed,
     }
 
 
@@ -51,6 +52,7 @@ def episode_summary(sums: dict) -> dict:
     out["mean_power_w"] = sums["tx_energy"] / n
     out["mean_bs_power_w"] = sums["bs_energy"] / n
     out["qos_ratio"] = sums["qos"] / n
+    out["mean_speed"] = sums["speed"] / n  # the plant's mean forward speed, m/s
     return out
 
 

@@ -45,7 +45,8 @@ def results_markdown(run_dir: str) -> str:
     lines = [f"| metric (per test episode, {ev['episodes']} episodes) | mean | std |",
              "|---|---|---|"]
     for k in EVAL_METRICS:
-        lines.append(f"| {k} | {ev['mean'][k]:.4g} | {ev['std'][k]:.4g} |")
+        if k in ev["mean"]:  # a run evaluated before a metric existed lacks it
+            lines.append(f"| {k} | {ev['mean'][k]:.4g} | {ev['std'][k]:.4g} |")
     lines.append("")
     ratio = ev["delivery_ratio"]
     delivered = "n/a (no update sent)" if ratio is None else f"{100 * ratio:.2f}%"
@@ -222,7 +223,7 @@ def run_row(run_dir: str) -> dict:
         if len({weight_key(r) for r in rows}) != 1:
             raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
                              "use `report PAGE.md NAME RUN_DIR` for its table")
-        vals = {k: [r[k] for r in rows] for k in metrics}
+        vals = {k: [r.get(k, math.nan) for r in rows] for k in metrics}
         row = {k: (statistics.fmean(v), statistics.pstdev(v)) for k, v in vals.items()}
         row["last_violation"] = _latest([r.get("last_violation_step", "n/a") for r in rows])
         row.update(seeds=len(rows), over="seeds",
@@ -231,7 +232,8 @@ def run_row(run_dir: str) -> dict:
         row["recovery"] = pool_recovery([r.get("recovery") for r in rows])
     else:
         ev = folder.read_json(folder.eval)
-        row = {k: (ev["mean"][k], ev["std"][k]) for k in EVAL_METRICS}
+        row = {k: (ev["mean"].get(k, math.nan), ev["std"].get(k, math.nan))
+               for k in EVAL_METRICS}
         row["final_lambda"] = (read_metrics(run_dir)[-1]["lambda"], 0.0)
         row["last_violation"] = _latest([ev.get("last_violation_step", "n/a")])
         row.update(seeds=1, over="episodes", failed=ev["episodes"] - ev["full_length_episodes"],
@@ -239,6 +241,7 @@ def run_row(run_dir: str) -> dict:
         row["recovery"] = pool_recovery([ev.get("recovery")])
     row["steps"] = tcfg.num_iterations * tcfg.steps_per_iteration
     row["overrides"] = _overrides(tcfg)
+    row["env"] = tcfg.env
     return row
 
 
@@ -299,24 +302,33 @@ def recovery_cells(recovery: dict | None) -> tuple[str, str]:
 
 
 def runs_table_markdown(runs: dict[str, str]) -> str:
-    """{label: run_dir} -> a Markdown table, one row per run."""
+    """{label: run_dir} -> a Markdown table, one row per run; an Ant table adds the mean
+    forward speed (—: a run evaluated before it was recorded)."""
+    rows = {label: _read_run(label, run_dir, run_row) for label, run_dir in runs.items()}
     cols = (("updates", "{:.1f}"), ("violations", "{:.1f}"), ("episode_length", "{:.0f}"),
             ("control_return", "{:.1f}"), ("final_lambda", "{:.3g}"))
+    speed = bool(rows) and all(r["env"] == "ant" for r in rows.values())
+    if speed:
+        cols = (*cols[:3], ("mean_speed", "{:.2f}"), *cols[3:])
     lines = ["| run | overrides | env steps x seeds | " + " | ".join(c for c, _ in cols)
              + " | last violation step | failed episodes | recovered | max recovery steps |",
              "|---" * (len(cols) + 7) + "|"]
-    for label, run_dir in runs.items():
-        r = _read_run(label, run_dir, run_row)
+
+    def cell(value, fmt):
+        return "—" if math.isnan(value) else fmt.format(value)
+
+    for label, r in rows.items():
         over = " ".join(f"`{k}={v if isinstance(v, str) else json.dumps(v)}`"
                         for k, v in sorted(r["overrides"].items()))  # as the CLI takes them
-        cells = [f"{fmt.format(r[k][0])} ± {fmt.format(r[k][1])}" for k, fmt in cols]
+        cells = [f"{cell(r[k][0], fmt)} ± {cell(r[k][1], fmt)}" for k, fmt in cols]
         recovered, max_steps = recovery_cells(r["recovery"])
         lines.append(f"| {label} | {over or '(defaults)'} | {r['steps']:,} x {r['seeds']} | "
                      + " | ".join(cells) + f" | {r['last_violation']} | "
                      f"{r['failed']}/{r['episodes']} | {recovered} | {max_steps} |")
     lines += ["", "± over training seeds (each the mean of its test episodes), or over test "
               "episodes for a single seed; `final_lambda`: the last training iteration's; "
-              "last violation step: the latest step (0-based) of any test episode with C > 0; "
+              + ("`mean_speed`: the torso's mean forward speed in m/s; " if speed else "")
+              + "last violation step: the latest step (0-based) of any test episode with C > 0; "
               "recovered: displaced episodes (the UUB recovery test, Definition 3) back "
               "inside the bound for good by their end, summed over seeds, and the most steps "
               "one took (—: not tested)."]

@@ -77,6 +77,13 @@ class AgentConfig:
     # unwind (docs/stability.md)
     lambda_delay: float = 0.0
     lambda_max: float = 10.0
+    # contraction form: what lambda's PI step acts on. "contraction": e, the decrease
+    # estimate (excursions must shrink: Definition 3). "violation_rate": the share of the
+    # rollout's samples in Lambda less violation_budget, and the cost critic learns the
+    # indicator 1[C >= rho] instead of C (PPO-Lagrangian on the violations themselves: a
+    # hinge cost C would be cheapest hovering at the limit, half the steps over it)
+    lambda_signal: str = "contraction"
+    violation_budget: float = 0.01  # the share of samples in Lambda lambda allows
     periodic: bool = False  # beta = 1 at every step (the time-triggered baseline)
     # pi_H0 sees beta[k-1] (the paper's S^H0); false hides it from the trigger, which then
     # decides on the plant state and the held input alone (no exact-alternation shortcut)
@@ -359,6 +366,13 @@ class CSDACAgent:
 
     def first_value(self, params: dict, obs1_full: jax.Array) -> jax.Array:
         return self.nets.first_value.apply(params["v1"], obs1_full)[..., 0]
+
+    def stability_cost(self, constraint: jax.Array) -> jax.Array:
+        """What the cost critic Gamma_C learns and lambda prices: C itself, or with
+        ``lambda_signal=violation_rate`` the indicator of Lambda, 1[C >= rho]."""
+        if self.cfg.lambda_signal == "violation_rate":
+            return (constraint >= self.cfg.rho).astype(constraint.dtype)
+        return constraint
 
     def cost_value(self, params: dict, obs0: jax.Array) -> jax.Array:
         """Gamma_C(s) as the cost critic; zeros where Gamma_C takes (s, a)."""

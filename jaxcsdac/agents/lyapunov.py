@@ -138,6 +138,15 @@ def contraction_estimate(cost: jax.Array, c_future: jax.Array, valid: jax.Array,
     return e, count
 
 
+def violation_excess(cost: jax.Array, rho: float, budget: float
+                     ) -> tuple[jax.Array, jax.Array]:
+    """The share of a rollout's samples in Lambda = {C >= rho} less ``budget``: positive
+    while the plant violates more often than allowed (the error of lambda's PI step with
+    ``lambda_signal=violation_rate``). cost: (T, B). Returns (excess, number of samples)."""
+    inside = (cost >= rho).astype(cost.dtype)
+    return inside.mean() - jnp.float32(budget), jnp.float32(inside.size)
+
+
 def pi_step(m: Multiplier, e: jax.Array, count: jax.Array, ki: float, kp: float, ema: float,
             lambda_max: float, min_samples: int) -> Multiplier:
     """One PI step of lambda on e (Stooke et al. 2020's PID Lagrangian, without D):

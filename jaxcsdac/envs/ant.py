@@ -239,8 +239,8 @@ class Ant:
           data: the ``mjx.Data`` (or ``NativeData``) before the step.
           u: (8,) the input in [-1, 1] (clipped).
         Returns:
-          PlantStep(state=mjx.Data, obs (27,), reward, terminated, constraint), the last three
-          float32 scalars.
+          PlantStep(state=mjx.Data, obs (27,), reward, terminated, constraint, speed), the last
+          four float32 scalars.
         """
         m = self.mjx_model
         u = jnp.clip(u, -1.0, 1.0).astype(data.ctrl.dtype)
@@ -273,6 +273,7 @@ class Ant:
             reward=reward.astype(jnp.float32),
             terminated=terminated,
             constraint=jnp.maximum(jnp.abs(v) - self.cfg.speed_limit, 0.0).astype(jnp.float32),
+            speed=v.astype(jnp.float32),
         )
 
 

@@ -109,4 +109,5 @@ class CartPole:
             reward=jnp.float32(1.0),  # Gym's +1 per step, the terminal step included
             terminated=cartpole_terminated(nxt, self.cfg),
             constraint=cartpole_constraint(nxt, self.cfg),
+            speed=nxt[1],
         )

@@ -76,7 +76,8 @@ class ICPSObs:
 class StepInfo:
     """What a trainer and an evaluator need of the step that produced a state (scalars are
     float32): beta, delivered, u_applied (m,), tx_power sum a p (W), total_power P_total (W),
-    cap_exceeded, user_rate (N,), qos (N,), constraint C, control_reward R^ctrl, terminated,
+    cap_exceeded, user_rate (N,), qos (N,), constraint C, speed (the plant's forward speed),
+    control_reward R^ctrl, terminated,
     truncated, episode_step (steps of the episode so far, this one included), final_base_obs
     (the base obs reached before any auto-reset, for bootstrapping at truncation)."""
 
@@ -89,6 +90,7 @@ class StepInfo:
     user_rate: jax.Array
     qos: jax.Array
     constraint: jax.Array
+    speed: jax.Array
     control_reward: jax.Array
     terminated: jax.Array
     truncated: jax.Array
@@ -265,7 +267,7 @@ class ICPSEnv:
         info = StepInfo(
             beta=zero, delivered=zero, u_applied=u_held, tx_power=zero, total_power=zero,
             cap_exceeded=zero, user_rate=jnp.zeros((n,), jnp.float32), qos=qos,
-            constraint=zero, control_reward=zero, terminated=zero, truncated=zero,
+            constraint=zero, speed=zero, control_reward=zero, terminated=zero, truncated=zero,
             episode_step=jnp.int32(0), final_base_obs=obs.base,
         )
         return ICPSState(
@@ -306,7 +308,7 @@ class ICPSEnv:
         info = StepInfo(
             beta=beta, delivered=delivered, u_applied=u_applied, tx_power=link.tx_power,
             total_power=link.total_power, cap_exceeded=link.cap_exceeded,
-            user_rate=link.user_rate, qos=link.qos, constraint=ps.constraint,
+            user_rate=link.user_rate, qos=link.qos, constraint=ps.constraint, speed=ps.speed,
             control_reward=ps.reward, terminated=terminated, truncated=truncated,
             episode_step=t, final_base_obs=obs.base,
         )

@@ -22,6 +22,8 @@ class PlantStep:
       reward: control reward R^ctrl[k].
       terminated: 1.0 when the plant left its safe set (no bootstrapping past it).
       constraint: the stability constraint C(s, a) >= 0 of the paper's Section II-B.
+      speed: the plant's forward speed over the step (m/s; Ant: the torso's x-velocity that
+        its reward and constraint count; cart-pole: the cart's velocity).
     """
 
     state: Any
@@ -29,6 +31,7 @@ class PlantStep:
     reward: jax.Array
     terminated: jax.Array
     constraint: jax.Array
+    speed: jax.Array
 
 
 class Plant(Protocol):

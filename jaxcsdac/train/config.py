@@ -163,6 +163,8 @@ register_specs(AgentConfig, {
     "lambda_min_samples": Spec(ge=1),
     "lambda_delay": Spec(ge=0.0, lt=1.0),
     "lambda_max": Spec(gt=0.0),
+    "lambda_signal": Spec(choices=("contraction", "violation_rate")),
+    "violation_budget": Spec(ge=0.0, lt=1.0),
     "power_init": Spec(gt=0.0, lt=1.0),
     "send_floor": Spec(ge=0.0, lt=1.0),
     "send_floor_start": Spec(ge=0.0, lt=1.0),
@@ -180,6 +182,10 @@ def validate_agent(cfg: AgentConfig) -> None:
         raise ConfigError(f"power_inversion: needs power_policy=subcarrier (the per-sub-carrier "
                           f"pi_L1 reads each sub-carrier's gain), got power_policy="
                           f"{cfg.power_policy}")
+    if cfg.lambda_signal != "contraction" and cfg.lyapunov_form != "contraction":
+        raise ConfigError(f"lambda_signal: {cfg.lambda_signal!r} needs lyapunov_form="
+                          f"contraction (the paper form steps lambda on Delta), got "
+                          f"lyapunov_form={cfg.lyapunov_form}")
     if cfg.terminal_cost == "repeat" and cfg.lyapunov_discount >= 1.0:
         raise ConfigError("terminal_cost: 'repeat' needs lyapunov_discount < 1 (the terminal "
                           f"cost repeated forever sums to C / (1 - gamma)), got "

@@ -172,13 +172,19 @@ class Trainer:
         return carry, traj
 
     def _multiplier_step(self, ts: TrainState, traj: dict):
-        """The contraction form's once-per-iteration lambda step on this rollout's e."""
+        """The contraction form's once-per-iteration lambda step on this rollout's e, or on
+        its excess violation rate (``lambda_signal=violation_rate``). Returns (multiplier,
+        e, e's samples in Lambda, the rollout's violation rate)."""
         acfg = self.agent.cfg
         c_future, valid = lyapunov.future_cost(traj["constraint"], traj["terminated"],
                                                traj["done"], acfg.lyapunov_horizon)
         e, count = lyapunov.contraction_estimate(traj["constraint"], c_future, valid,
                                                  acfg.rho, acfg.alpha3)
-        return self.agent.step_multiplier(ts.multiplier, e, count, self.progress(ts)), e, count
+        excess, samples = lyapunov.violation_excess(traj["constraint"], acfg.rho,
+                                                    acfg.violation_budget)
+        signal = (excess, samples) if acfg.lambda_signal == "violation_rate" else (e, count)
+        multiplier = self.agent.step_multiplier(ts.multiplier, *signal, self.progress(ts))
+        return multiplier, e, count, excess + acfg.violation_budget
 
     def _make_batch(self, ts: TrainState, env_state: ICPSState, traj: dict, key,
                     lam: jax.Array) -> Batch:
@@ -192,7 +198,7 @@ class Trainer:
         target_c = jnp.zeros_like(r0)
         if agent.cost_critic:
             # The cost on the reward's scale, so that lambda prices C in units of R^0.
-            c = traj["constraint"] * cfg.reward_scale_base
+            c = agent.stability_cost(traj["constraint"]) * cfg.reward_scale_base
             adv_c, target_c = lyapunov.cost_advantage(
                 c, dec.vc, traj["vc_next"], traj["terminated"], traj["done"],
                 agent.cfg.lyapunov_discount, cfg.gae_lambda, agent.cfg.terminal_cost)
@@ -276,7 +282,7 @@ class Trainer:
     def iteration(self, ts: TrainState) -> tuple[TrainState, dict]:
         key, k_roll, k_boot, k_upd = jax.random.split(ts.key, 4)
         (env_state, running, done_sums, done_count), traj = self._rollout(ts, k_roll)
-        multiplier, e, e_count = self._multiplier_step(ts, traj)
+        multiplier, e, e_count, violation_rate = self._multiplier_step(ts, traj)
         batch = self._make_batch(ts, env_state, traj, k_boot, multiplier.value)
         (params, opt_state, lam), diag = self._update(ts, batch, k_upd, multiplier.value)
         multiplier = multiplier.replace(value=lam)  # the paper form steps it per minibatch
@@ -325,6 +331,7 @@ class Trainer:
             "lambda": lam,
             "contraction_e": e,  # the decrease estimate of this rollout (all forms)
             "lambda_samples": e_count,  # its samples in Lambda
+            "violation_rate": violation_rate,  # the share of the rollout's samples in Lambda
             **diag,
         }
         return new, metrics

@@ -141,6 +141,18 @@ def test_pi_step_signs(e, direction):
     assert float(new.e_avg) == pytest.approx(0.1 * e)
 
 
+def test_violation_excess_is_the_share_in_lambda_less_the_budget():
+    cost = jnp.array([[0.0, 0.5], [2e-3, 1e-4], [0.0, 0.0], [0.3, 0.0]])  # 3 of 8 >= rho
+    excess, n = lyapunov.violation_excess(cost, 1e-3, 0.1)
+    assert float(excess) == pytest.approx(3 / 8 - 0.1) and float(n) == 8.0
+    # under the budget lambda's PI step falls, over it it rises
+    m = lyapunov.Multiplier.create(1.0)
+    for budget, direction in ((0.5, -1), (0.1, 1)):
+        e, n = lyapunov.violation_excess(cost, 1e-3, budget)
+        new = lyapunov.pi_step(m, e, n, 0.2, 0.5, 0.1, 10.0, 32 if n >= 32 else 1)
+        assert np.sign(float(new.value - m.value)) == direction
+
+
 def test_pi_step_stays_in_bounds_and_skips_small_lambda_sets():
     m = lyapunov.Multiplier.create(1.0)
     low = lyapunov.pi_step(m, jnp.float32(-100.0), jnp.float32(100), 0.2, 0.5, 0.1, 5.0, 32)

@@ -111,9 +111,10 @@ def test_reward_termination_constraint(ant, jitted):
     np.testing.assert_array_equal(out.state.ctrl, uc)
     v = (out.state.xpos[1, 0] - data.xpos[1, 0]) / dt
     expected = v + ant.cfg.healthy_reward - ant.cfg.ctrl_cost_weight * jnp.sum(uc**2)
-    for x in (out.reward, out.terminated, out.constraint):
+    for x in (out.reward, out.terminated, out.constraint, out.speed):
         assert x.shape == () and x.dtype == jnp.float32
     np.testing.assert_allclose(out.reward, expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out.speed, v, rtol=1e-5, atol=1e-6)  # Brax's forward velocity
     np.testing.assert_array_equal(out.obs, jnp.concatenate([out.state.qpos[2:], out.state.qvel]))
     assert abs(float(v)) <= ant.cfg.speed_limit
     assert float(out.constraint) == 0.0

@@ -63,6 +63,7 @@ def test_force_is_clipped_and_scaled():
     a = plant.step(s, jnp.array([5.0])).state
     b = cartpole_dynamics(s, jnp.float32(10.0))
     np.testing.assert_allclose(a, b)
+    assert float(plant.step(s, jnp.array([5.0])).speed) == pytest.approx(float(b[1]))  # x_dot
 
 
 def test_termination_thresholds_and_constraint():

@@ -109,6 +109,34 @@ def test_the_trigger_warm_start_sends_in_collection_and_falls_away():
     assert float(m["send_floor"][-1]) == 0.0
 
 
+@pytest.mark.timeout(600)
+def test_lambda_on_the_violation_rate_prices_the_indicator_of_lambda():
+    """lambda_signal=violation_rate: the cost critic's target is built on 1[C >= rho] (not C),
+    and lambda steps on the rollout's share of samples in Lambda less the budget."""
+    from jaxcsdac.agents import lyapunov
+
+    over = {**TINY, "lambda_signal": "violation_rate", "violation_budget": 0.0,
+            "lambda_kp": 0.0, "rho": 1e-3}
+    t = make_train(resolve_config(over))
+    ts = t.init(jax.random.PRNGKey(5))
+    (env_state, *_), traj = t._rollout(ts, jax.random.PRNGKey(6))
+    batch = t._make_batch(ts, env_state, traj, jax.random.PRNGKey(7), ts.multiplier.value)
+    dec, cfg = traj["dec"], t.cfg
+    indicator = (traj["constraint"] >= 1e-3).astype(jnp.float32) * cfg.reward_scale_base
+    _, target = lyapunov.cost_advantage(indicator, dec.vc, traj["vc_next"],
+                                        traj["terminated"], traj["done"],
+                                        cfg.agent.lyapunov_discount, cfg.gae_lambda)
+    np.testing.assert_allclose(np.asarray(batch.target_c), np.asarray(target).reshape(-1),
+                               rtol=1e-5, atol=1e-6)
+    m, *_, rate = t._multiplier_step(ts, traj)
+    share = float((traj["constraint"] >= 1e-3).mean())
+    assert share > 0.0  # displaced resets start outside the bound
+    assert float(rate) == pytest.approx(share)
+    # budget 0: the integral rises by ki x the share (and stays put with no violation)
+    start = float(ts.multiplier.value)
+    assert float(m.value) == pytest.approx(start + cfg.agent.lambda_ki * share, rel=1e-5)
+
+
 def test_the_unconstrained_ablation_trains_on_the_reward_advantage_alone():
     """lyapunov=false: lambda is 0 from the start, so the base actors' advantage is R^0's
     GAE advantage, not the Lagrangian's (A_r - lambda A^C) / (1 + lambda) at lambda_init
