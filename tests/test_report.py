@@ -10,10 +10,10 @@ from jaxcsdac.train.run import resolve_config
 from jaxcsdac.train.run_folder import RunFolder
 
 
-def single_run(path, overrides, episode_lengths, final_lambda):
+def single_run(path, overrides, episode_lengths, final_lambda, env="cartpole"):
     path.mkdir()
     RunFolder(str(path)).save_config(
-        resolve_config({"env": "cartpole", "run_dir": str(path), **overrides}))
+        resolve_config({"env": env, "run_dir": str(path), **overrides}))
     n = len(episode_lengths)
     mean = {k: 1.0 for k in EVAL_METRICS}
     mean["episode_length"] = sum(episode_lengths) / n
@@ -187,3 +187,25 @@ def test_power_table_pools_seeds_and_refuses_an_unaudited_run(tmp_path, capsys):
     old = single_run(tmp_path / "old", {}, [300], 0.0)  # an eval.json without the audit
     with pytest.raises(SystemExit, match="evaluated before the downlink audit"):
         power_row(old)
+
+
+def test_an_ant_table_shows_the_mean_speed_and_a_dash_where_it_was_not_recorded(tmp_path):
+    new = single_run(tmp_path / "new", {}, [300, 300], 0.0, env="ant")
+    ev = json.loads((tmp_path / "new" / "eval.json").read_text())
+    ev["mean"]["mean_speed"], ev["std"]["mean_speed"] = 2.125, 0.25
+    (tmp_path / "new" / "eval.json").write_text(json.dumps(ev))
+    old = single_run(tmp_path / "old", {}, [300, 300], 0.0, env="ant")
+    ev = json.loads((tmp_path / "old" / "eval.json").read_text())
+    del ev["mean"]["mean_speed"], ev["std"]["mean_speed"]  # evaluated before it existed
+    (tmp_path / "old" / "eval.json").write_text(json.dumps(ev))
+    cart = single_run(tmp_path / "cart", {}, [300, 300], 0.0)
+    page = tmp_path / "page.md"
+    page.write_text("<!-- BEGIN results:a -->\n<!-- END results:a -->\n"
+                    "<!-- BEGIN results:c -->\n<!-- END results:c -->\n")
+    assert main(["table", str(page), "a", f"new={new}", f"old={old}"]) == 0
+    assert main(["table", str(page), "c", f"cart={cart}"]) == 0
+    text = page.read_text()
+    lines = {line.split(" | ")[0]: line for line in text.splitlines()}
+    assert "| 2.12 ± 0.25 |" in lines["| new"] and "| — ± — |" in lines["| old"]
+    assert text.count("mean_speed") == 2  # the Ant table's header and footer only
+    assert lines["| cart"].count(" | ") == lines["| new"].count(" | ") - 1
