@@ -55,6 +55,12 @@ class TrainConfig:
     mu1: float = param(0.2, ge=0.0)
     mu2: float = param(100.0, ge=0.0)
     mu3: float = param(1.0, ge=0.0)
+    # a curriculum on mu1: the base module's training reward prices an update at 0 until
+    # mu1_ramp_start of the run, then linearly more, to mu1 at mu1_ramp_end (both 0: mu1
+    # throughout). With the trigger's warm start, a price on its forced sends teaches an
+    # untrained plant to end its episodes (measured on Ant at mu1 = 1: episodes of 18 steps)
+    mu1_ramp_start: float = param(0.0, ge=0.0, lt=1.0)
+    mu1_ramp_end: float = param(0.0, ge=0.0, le=1.0, relation=(">=", "mu1_ramp_start"))
     # run management (not part of the jitted program)
     run_dir: str | None = None
     resume: bool = False

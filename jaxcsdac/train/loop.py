@@ -131,6 +131,16 @@ class Trainer:
         """This iteration's send floor (the trigger's warm start, ``send_floor_at``)."""
         return self.agent.send_floor_at(self.progress(ts))
 
+    def update_price(self, ts: TrainState) -> jax.Array:
+        """This iteration's share of mu1 in the base module's training reward (the mu1
+        curriculum, ``mu1_ramp_start`` to ``mu1_ramp_end``): 0 before, 1 after."""
+        start, end = self.cfg.mu1_ramp_start, self.cfg.mu1_ramp_end
+        if end == 0.0:
+            return jnp.float32(1.0)
+        p = self.progress(ts)
+        ramp = jnp.clip((p - start) / max(end - start, 1e-6), 0.0, 1.0)
+        return jnp.where(p >= end, 1.0, ramp).astype(jnp.float32)
+
     def _rollout(self, ts: TrainState, key: jax.Array):
         agent, env, n = self.agent, self.env, self.cfg.num_envs
         floor = self.send_floor(ts)
@@ -190,7 +200,9 @@ class Trainer:
                     lam: jax.Array) -> Batch:
         cfg, agent = self.cfg, self.agent
         dec = traj["dec"]
-        r0 = traj["r0"] * cfg.reward_scale_base
+        # R^0 = R^ctrl - mu1 beta, its update price scaled by the mu1 curriculum
+        refund = (1.0 - self.update_price(ts)) * ts.env_state.weights.mu1 * traj["beta"]
+        r0 = (traj["r0"] + refund) * cfg.reward_scale_base
         adv0, target0 = ppo.gae(r0, dec.v0, traj["v0_next"], traj["terminated"],
                                 traj["done"], cfg.gamma, cfg.gae_lambda)
         if cfg.value_target == "td":
@@ -323,6 +335,7 @@ class Trainer:
             "embb_power_w": (sc_power * to_embb).sum(-1).mean(),
             "update_rate": beta.mean(),
             "send_floor": self.send_floor(ts),  # the trigger's warm start this iteration
+            "update_price": self.update_price(ts),  # mu1's share in R^0 (its curriculum)
             "delivery_ratio": traj["delivered"].sum() / jnp.maximum(beta.sum(), 1.0),
             "qos_ratio": traj["qos"].mean(),
             "cap_exceeded": traj["cap"].mean(),

@@ -23,6 +23,10 @@ from jaxcsdac.train.run import resolve_config
      ({"send_floor_start": 1.0}, "send_floor_start"),
      ({"send_floor_start": 0.5, "send_floor_decay": 0.0}, "send_floor_decay"),
      ({"send_floor_decay": 1.5}, "send_floor_decay"),
+     ({"mu1_ramp_start": 0.5, "mu1_ramp_end": 0.3}, "mu1_ramp_end"),
+     ({"lambda_signal": "violations"}, "lambda_signal"),
+     ({"lambda_signal": "violation_rate", "lyapunov_form": "paper"}, "lambda_signal"),
+     ({"violation_budget": 1.0}, "violation_budget"),
      ({"power_inversion": True, "power_policy": "joint"}, "power_inversion")],
 )
 def test_bad_value_names_the_key(flat, key):

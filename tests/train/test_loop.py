@@ -137,6 +137,42 @@ def test_lambda_on_the_violation_rate_prices_the_indicator_of_lambda():
     assert float(m.value) == pytest.approx(start + cfg.agent.lambda_ki * share, rel=1e-5)
 
 
+@pytest.mark.timeout(600)
+def test_the_mu1_curriculum_refunds_the_update_price_before_its_ramp():
+    """mu1_ramp_start/end: before the ramp R^0's advantage is built on R^ctrl alone (the
+    update price refunded), during it on R^ctrl - share x mu1 beta, after it on R^0."""
+    from jaxcsdac.agents import ppo
+
+    t = make_train(resolve_config({**TINY, "mu1": 2.0, "mu1_ramp_start": 0.25,
+                                   "mu1_ramp_end": 0.75}))
+    ts = t.init(jax.random.PRNGKey(5))
+    (env_state, *_), traj = t._rollout(ts, jax.random.PRNGKey(6))
+    cfg, dec = t.cfg, traj["dec"]
+    assert t.num_iterations == 4  # progress 0, 0.25, 0.5, 0.75
+    for iteration, share in ((0, 0.0), (1, 0.0), (2, 0.5), (3, 1.0)):
+        at = ts.replace(iteration=jnp.int32(iteration))
+        assert float(t.update_price(at)) == pytest.approx(share)
+        batch = t._make_batch(at, env_state, traj, jax.random.PRNGKey(7), at.multiplier.value)
+        r0 = (traj["r0"] + (1.0 - share) * 2.0 * traj["beta"]) * cfg.reward_scale_base
+        adv, _ = ppo.gae(r0, dec.v0, traj["v0_next"], traj["terminated"], traj["done"],
+                         cfg.gamma, cfg.gae_lambda)
+        adv_c, _ = lyapunov_cost_adv(t, traj)
+        lam = at.multiplier.value
+        expected = (adv - lam * adv_c) / (1.0 + lam)
+        np.testing.assert_allclose(np.asarray(batch.adv0), np.asarray(expected).reshape(-1),
+                                   rtol=1e-4, atol=1e-5)
+
+
+def lyapunov_cost_adv(t, traj):
+    from jaxcsdac.agents import lyapunov
+
+    dec, cfg = traj["dec"], t.cfg
+    c = t.agent.stability_cost(traj["constraint"]) * cfg.reward_scale_base
+    return lyapunov.cost_advantage(c, dec.vc, traj["vc_next"], traj["terminated"],
+                                   traj["done"], cfg.agent.lyapunov_discount, cfg.gae_lambda,
+                                   cfg.agent.terminal_cost)
+
+
 def test_the_unconstrained_ablation_trains_on_the_reward_advantage_alone():
     """lyapunov=false: lambda is 0 from the start, so the base actors' advantage is R^0's
     GAE advantage, not the Lagrangian's (A_r - lambda A^C) / (1 + lambda) at lambda_init
