@@ -128,7 +128,8 @@ def grid_markdown(run_dir: str, page: str, name: str = "grid") -> str:
              f"{cfg['total_env_steps']} {axes} grid.seeds={grid['seeds']} "
              f"run_dir={run_dir}`: {timing['points']} training runs in "
              f"**{timing['grid_run_wall_s']:.0f} s** (batches of {timing['batch_size']} "
-             f"points, {timing['devices']} device(s), {os.cpu_count()} CPU cores). "
+             f"points, {timing['devices']} device(s), {os.cpu_count()} CPU cores"
+             + (f", {timing['cpu']}" if timing.get("cpu") else "") + "). "
              f"Mean ± std over seeds of the {cfg['eval_episodes']}-episode test means; "
              "**bold**: Pareto-optimal.",
              "", "| mu1 | mu2 | mu3 | updates | radiated power (W) | BS power (W) | "

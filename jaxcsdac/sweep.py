@@ -51,6 +51,7 @@ from jaxcsdac.train.grid import (
 )
 from jaxcsdac.train.host_loop import divergence
 from jaxcsdac.train.loop import Trainer, make_train
+from jaxcsdac.train.records import host_cpu
 from jaxcsdac.train.run_folder import RunFolder, prepare_run_folder
 
 
@@ -210,7 +211,7 @@ def grid_run(cfg: TrainConfig, grid: GridConfig,
         folder.write_json(folder.timing, {
             "grid_run_wall_s": wall, "points": len(points), "batch_size": batch,
             "devices": ndev, "processes": group, "backend": jax.default_backend(),
-            "resumed": bool(cfg.resume)})
+            "resumed": bool(cfg.resume), "cpu": host_cpu()})
     return {"run_dir": folder.path, "points": done_rows, **out, "wall_s": wall}
 
 

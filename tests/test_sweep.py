@@ -44,6 +44,8 @@ def test_grid_run_files(one_device_grid):
         assert os.path.exists(os.path.join(out["run_dir"], name)), name
     assert len(out["grid"]) == 2 and all(r["seeds"] == 2 for r in out["grid"])
     assert all(r["recovery"]["episodes"] == 3 for r in one)
+    with open(os.path.join(out["run_dir"], "timing.json")) as f:
+        assert json.load(f)["cpu"]  # a grid's wall time belongs to its CPU
     table = format_grid_table(out["grid"], out["pareto"], out["run_dir"])
     assert len(table.splitlines()) == 2 + 2
     # every point audited: the downlink's front and, in the report's block, its table
