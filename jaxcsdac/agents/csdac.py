@@ -79,11 +79,12 @@ class AgentConfig:
     lambda_max: float = 10.0
     # contraction form: what lambda's PI step acts on. "contraction": e, the decrease
     # estimate (excursions must shrink: Definition 3). "violation_rate": the share of the
-    # rollout's samples in Lambda less violation_budget, and the cost critic learns the
+    # rollout's samples in Lambda relative to violation_budget (share / budget - 1, as
+    # scale-free as e), and the cost critic learns the
     # indicator 1[C >= rho] instead of C (PPO-Lagrangian on the violations themselves: a
     # hinge cost C would be cheapest hovering at the limit, half the steps over it)
     lambda_signal: str = "contraction"
-    violation_budget: float = 0.01  # the share of samples in Lambda lambda allows
+    violation_budget: float = 0.01  # the share of samples in Lambda that lambda allows
     periodic: bool = False  # beta = 1 at every step (the time-triggered baseline)
     # pi_H0 sees beta[k-1] (the paper's S^H0); false hides it from the trigger, which then
     # decides on the plant state and the held input alone (no exact-alternation shortcut)

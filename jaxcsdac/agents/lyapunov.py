@@ -139,12 +139,14 @@ def contraction_estimate(cost: jax.Array, c_future: jax.Array, valid: jax.Array,
 
 
 def violation_excess(cost: jax.Array, rho: float, budget: float
-                     ) -> tuple[jax.Array, jax.Array]:
-    """The share of a rollout's samples in Lambda = {C >= rho} less ``budget``: positive
-    while the plant violates more often than allowed (the error of lambda's PI step with
-    ``lambda_signal=violation_rate``). cost: (T, B). Returns (excess, number of samples)."""
-    inside = (cost >= rho).astype(cost.dtype)
-    return inside.mean() - jnp.float32(budget), jnp.float32(inside.size)
+                     ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The share of a rollout's samples in Lambda = {C >= rho} relative to ``budget``,
+    share / budget - 1: positive while the plant violates more often than allowed (the
+    error of lambda's PI step with ``lambda_signal=violation_rate``; scale-free, as e is,
+    so that one set of PI gains serves both). cost: (T, B); budget > 0. Returns (error,
+    number of samples, share)."""
+    share = (cost >= rho).astype(cost.dtype).mean()
+    return share / jnp.float32(budget) - 1.0, jnp.float32(cost.size), share
 
 
 def pi_step(m: Multiplier, e: jax.Array, count: jax.Array, ki: float, kp: float, ema: float,

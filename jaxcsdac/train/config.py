@@ -170,7 +170,7 @@ register_specs(AgentConfig, {
     "lambda_delay": Spec(ge=0.0, lt=1.0),
     "lambda_max": Spec(gt=0.0),
     "lambda_signal": Spec(choices=("contraction", "violation_rate")),
-    "violation_budget": Spec(ge=0.0, lt=1.0),
+    "violation_budget": Spec(gt=0.0, lt=1.0),
     "power_init": Spec(gt=0.0, lt=1.0),
     "send_floor": Spec(ge=0.0, lt=1.0),
     "send_floor_start": Spec(ge=0.0, lt=1.0),

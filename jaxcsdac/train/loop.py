@@ -190,11 +190,11 @@ class Trainer:
                                                traj["done"], acfg.lyapunov_horizon)
         e, count = lyapunov.contraction_estimate(traj["constraint"], c_future, valid,
                                                  acfg.rho, acfg.alpha3)
-        excess, samples = lyapunov.violation_excess(traj["constraint"], acfg.rho,
-                                                    acfg.violation_budget)
+        excess, samples, share = lyapunov.violation_excess(traj["constraint"], acfg.rho,
+                                                           acfg.violation_budget)
         signal = (excess, samples) if acfg.lambda_signal == "violation_rate" else (e, count)
         multiplier = self.agent.step_multiplier(ts.multiplier, *signal, self.progress(ts))
-        return multiplier, e, count, excess + acfg.violation_budget
+        return multiplier, e, count, share
 
     def _make_batch(self, ts: TrainState, env_state: ICPSState, traj: dict, key,
                     lam: jax.Array) -> Batch:

@@ -141,15 +141,16 @@ def test_pi_step_signs(e, direction):
     assert float(new.e_avg) == pytest.approx(0.1 * e)
 
 
-def test_violation_excess_is_the_share_in_lambda_less_the_budget():
+def test_violation_excess_is_the_share_in_lambda_relative_to_the_budget():
     cost = jnp.array([[0.0, 0.5], [2e-3, 1e-4], [0.0, 0.0], [0.3, 0.0]])  # 3 of 8 >= rho
-    excess, n = lyapunov.violation_excess(cost, 1e-3, 0.1)
-    assert float(excess) == pytest.approx(3 / 8 - 0.1) and float(n) == 8.0
+    excess, n, share = lyapunov.violation_excess(cost, 1e-3, 0.125)
+    assert float(share) == pytest.approx(3 / 8) and float(n) == 8.0
+    assert float(excess) == pytest.approx(3 / 8 / 0.125 - 1.0)
     # under the budget lambda's PI step falls, over it it rises
     m = lyapunov.Multiplier.create(1.0)
     for budget, direction in ((0.5, -1), (0.1, 1)):
-        e, n = lyapunov.violation_excess(cost, 1e-3, budget)
-        new = lyapunov.pi_step(m, e, n, 0.2, 0.5, 0.1, 10.0, 32 if n >= 32 else 1)
+        e, n, _ = lyapunov.violation_excess(cost, 1e-3, budget)
+        new = lyapunov.pi_step(m, e, n, 0.2, 0.5, 0.1, 10.0, 1)
         assert np.sign(float(new.value - m.value)) == direction
 
 

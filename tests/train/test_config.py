@@ -27,6 +27,7 @@ from jaxcsdac.train.run import resolve_config
      ({"lambda_signal": "violations"}, "lambda_signal"),
      ({"lambda_signal": "violation_rate", "lyapunov_form": "paper"}, "lambda_signal"),
      ({"violation_budget": 1.0}, "violation_budget"),
+     ({"violation_budget": 0.0}, "violation_budget"),
      ({"power_inversion": True, "power_policy": "joint"}, "power_inversion")],
 )
 def test_bad_value_names_the_key(flat, key):

@@ -115,7 +115,7 @@ def test_lambda_on_the_violation_rate_prices_the_indicator_of_lambda():
     and lambda steps on the rollout's share of samples in Lambda less the budget."""
     from jaxcsdac.agents import lyapunov
 
-    over = {**TINY, "lambda_signal": "violation_rate", "violation_budget": 0.0,
+    over = {**TINY, "lambda_signal": "violation_rate", "violation_budget": 0.5,
             "lambda_kp": 0.0, "rho": 1e-3}
     t = make_train(resolve_config(over))
     ts = t.init(jax.random.PRNGKey(5))
@@ -132,9 +132,10 @@ def test_lambda_on_the_violation_rate_prices_the_indicator_of_lambda():
     share = float((traj["constraint"] >= 1e-3).mean())
     assert share > 0.0  # displaced resets start outside the bound
     assert float(rate) == pytest.approx(share)
-    # budget 0: the integral rises by ki x the share (and stays put with no violation)
+    # the integral moves by ki x (share / budget - 1)
     start = float(ts.multiplier.value)
-    assert float(m.value) == pytest.approx(start + cfg.agent.lambda_ki * share, rel=1e-5)
+    expected = max(start + cfg.agent.lambda_ki * (share / 0.5 - 1.0), 0.0)
+    assert float(m.value) == pytest.approx(expected, rel=1e-5)
 
 
 @pytest.mark.timeout(600)
