@@ -89,6 +89,9 @@ class AgentConfig:
     # pi_H0 sees beta[k-1] (the paper's S^H0); false hides it from the trigger, which then
     # decides on the plant state and the held input alone (no exact-alternation shortcut)
     trigger_prev_beta: bool = True
+    # pi_H0 also sees the candidate input, pi_L0's mean for beta = 1 (held fixed in pi_H0's
+    # gradient): an event trigger can then compare what it would send with what is held
+    trigger_candidate: bool = False
     # during collection pi_H0 sends with probability at least this (beta = 1 drawn from
     # send_floor + (1 - send_floor) pi_H0(1)), and its PPO ratio is against that behaviour
     # probability; a way out of the passive trap (pi_L0 learns only where beta = 1). The
@@ -182,6 +185,7 @@ class CSDACAgent:
                                   power_policy=cfg.power_policy,
                                   power_baseline=self.subcarrier_credit,
                                   power_hidden=cfg.power_hidden,
+                                  trigger_candidate=cfg.trigger_candidate,
                                   power_inversion=cfg.power_inversion)
 
     @property
@@ -214,11 +218,17 @@ class CSDACAgent:
     # --- the four policies ---
     def trigger_logits(self, params: dict, obs0: jax.Array) -> jax.Array:
         """pi_H0's two logits; s^0 = (plant obs, beta[k-1], u_held), beta[k-1] zeroed
-        unless ``trigger_prev_beta``."""
+        unless ``trigger_prev_beta``, and with ``trigger_candidate`` the candidate input
+        clip(pi_L0's mean at beta = 1) appended."""
+        x = obs0
         if not self.cfg.trigger_prev_beta:
             col = self.sizes.base_obs - self.sizes.control - 1
-            obs0 = obs0.at[..., col].set(0.0)
-        return self.nets.base_policy.apply(params["pi_h0"], obs0)
+            x = x.at[..., col].set(0.0)
+        if self.cfg.trigger_candidate:
+            mean_u, _ = self.nets.control_policy.apply(
+                params["pi_l0"], self._control_input(obs0, jnp.ones(obs0.shape[:-1])))
+            x = jnp.concatenate([x, jax.lax.stop_gradient(jnp.clip(mean_u, -1.0, 1.0))], -1)
+        return self.nets.base_policy.apply(params["pi_h0"], x)
 
     @property
     def floored(self) -> bool:

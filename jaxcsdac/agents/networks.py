@@ -182,8 +182,10 @@ class CSDACNetworks:
     def __init__(self, sizes: NetworkSizes, hidden: Sequence[int], power_init: float,
                  u_log_std: float, power_log_std: float, cost_critic: bool = False,
                  power_policy: str = "subcarrier", power_baseline: bool = True,
-                 power_hidden: Sequence[int] = (32, 32), power_inversion: bool = False):
+                 power_hidden: Sequence[int] = (32, 32), power_inversion: bool = False,
+                 trigger_candidate: bool = False):
         self.sizes = sizes
+        self.trigger_inputs = sizes.base_obs + (sizes.control if trigger_candidate else 0)
         hidden = tuple(hidden)
         j, n = sizes.num_subcarriers, sizes.num_users
         self.base_policy = MLP(hidden, 2, out_scale=0.01)  # pi_H0 logits
@@ -214,7 +216,7 @@ class CSDACNetworks:
         else:
             power = self.power_policy.init(k[5], jnp.zeros((s.first_obs + 1 + j * (n + 1),)))
         params = {
-            "pi_h0": self.base_policy.init(k[0], o0),
+            "pi_h0": self.base_policy.init(k[0], jnp.zeros((self.trigger_inputs,))),
             "pi_l0": self.control_policy.init(k[1], jnp.zeros((s.base_obs + 1,))),
             "v0": self.base_value.init(k[2], o0),
             "gamma_c": self.lyapunov_critic.init(k[3], o0, jnp.float32(0), jnp.zeros(s.control)),

@@ -395,3 +395,21 @@ def test_channel_inversion_gives_every_distance_the_same_snr(inversion):
     else:
         np.testing.assert_allclose(level, level[0], atol=1e-6)
         np.testing.assert_allclose(snr_db[0] - snr_db[2], 30 * np.log10(5.0), rtol=1e-4)
+
+
+def test_the_trigger_sees_the_candidate_input_but_sends_no_gradient_into_it():
+    """trigger_candidate: pi_H0's logits move with pi_L0's mean at beta = 1 (what would be
+    sent), and pi_H0's loss leaves pi_L0's parameters alone through that input."""
+    agent = CSDACAgent(SIZES, AgentConfig(hidden=(16, 16), trigger_candidate=True))
+    params = agent.init(jax.random.PRNGKey(0))
+    assert params["pi_h0"]["params"]["Dense_0"]["kernel"].shape[0] == 6 + 1
+    o0 = jax.random.normal(jax.random.PRNGKey(1), (8, 6))
+    base = agent.trigger_logits(params, o0)
+    moved = jax.tree.map(lambda x: x + 0.5, params["pi_l0"])
+    other = agent.trigger_logits({**params, "pi_l0": moved}, o0)
+    assert float(jnp.abs(other - base).max()) > 0.0
+    grads = jax.grad(lambda p: agent.trigger_logits(p, o0).sum())(params)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads["pi_l0"]))
+    assert any(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(grads["pi_h0"]))
+    _, _, dec = decisions(agent, params)  # the cascade acts with it
+    assert set(np.unique(dec.beta)) == {0, 1}
