@@ -1,9 +1,24 @@
 # Training defaults for env=ant (any key can be overridden as key=value).
 env: ant
-total_env_steps: 3000000
+total_env_steps: 10000000
 num_envs: 256
 unroll_length: 32
 update_epochs: 4
 num_minibatches: 4
 learning_rate: 0.0003
 log_every: 10
+# The walking recipe (docs/ant.md), chosen on seed 302: a warm start in which the trigger
+# sends with probability at least 0.99, falling to 0 over 60% of the run, so that pi_L0
+# learns a gait before pi_H0 may hold (the passive trap); the update price mu1 = 2 refunded
+# until 30% of the run and ramped in by 60% (paid from the start, the forced sends teach the
+# ant to fall); pi_H0 sees the candidate input; lambda on the share of samples over the
+# speed limit (1% allowed), held at lambda_init over the first 20% (the untrained ant's
+# falls are violations too)
+send_floor_start: 0.99
+send_floor_decay: 0.6
+mu1: 2.0
+mu1_ramp_start: 0.3
+mu1_ramp_end: 0.6
+trigger_candidate: true
+lambda_signal: violation_rate
+lambda_delay: 0.2
