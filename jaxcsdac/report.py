@@ -225,7 +225,8 @@ def run_row(run_dir: str) -> dict:
             raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
                              "use `report PAGE.md NAME RUN_DIR` for its table")
         vals = {k: [r.get(k, math.nan) for r in rows] for k in metrics}
-        row = {k: (statistics.fmean(v), statistics.pstdev(v)) for k, v in vals.items()}
+        row = {k: ((math.nan, math.nan) if any(map(math.isnan, v))  # not recorded then
+                   else (statistics.fmean(v), statistics.pstdev(v))) for k, v in vals.items()}
         row["last_violation"] = _latest([r.get("last_violation_step", "n/a") for r in rows])
         row.update(seeds=len(rows), over="seeds",
                    failed=sum(r["failed_episodes"] for r in rows),

@@ -199,6 +199,14 @@ def test_an_ant_table_shows_the_mean_speed_and_a_dash_where_it_was_not_recorded(
     del ev["mean"]["mean_speed"], ev["std"]["mean_speed"]  # evaluated before it existed
     (tmp_path / "old" / "eval.json").write_text(json.dumps(ev))
     cart = single_run(tmp_path / "cart", {}, [300, 300], 0.0)
+    rows = [{"failed_episodes": 0, "final_lambda": 0.0}] * 2
+    grid = grid_folder(tmp_path / "g", {}, rows)
+    for line in (lines := (tmp_path / "g" / "grid_points.jsonl").read_text().splitlines()):
+        assert "mean_speed" in json.loads(line)
+    (tmp_path / "g" / "grid_points.jsonl").write_text("\n".join(
+        json.dumps({k: v for k, v in json.loads(x).items() if k != "mean_speed"})
+        for x in lines) + "\n")
+    assert run_row(grid)["mean_speed"][0] != run_row(grid)["mean_speed"][0]  # nan: a dash
     page = tmp_path / "page.md"
     page.write_text("<!-- BEGIN results:a -->\n<!-- END results:a -->\n"
                     "<!-- BEGIN results:c -->\n<!-- END results:c -->\n")
