@@ -7,11 +7,17 @@ start displaced outside the constraint's bound, each recording ``recovery_steps`
 until the plant re-enters the bound for good (-1: it failed or ended outside).
 
 CLI: ``python -m jaxcsdac.evaluate run_dir=DIR [episodes=50] [recovery_episodes=50]
-[deterministic=true]`` (``recovery_episodes=0``: no recovery test).
+[deterministic=true]`` (``recovery_episodes=0``: no recovery test). With the bound of the
+env's constraint (``speed_limit`` for Ant, ``constraint_x`` for cart-pole) and ``out_dir``,
+the same policy is tested under another bound into a new run folder: the ablation lambda = 0
+trains the same policy at any bound (lambda is 0 and the bound enters only C), so one run
+serves every limit.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 from collections.abc import Callable
 
 import jax
@@ -25,15 +31,17 @@ from jaxcsdac.envs import ICPSAction, ICPSEnv, Weights
 from jaxcsdac.envs.allocation import audit
 from jaxcsdac.envs.icps import ICPSState
 from jaxcsdac.envs.ofdma import channel_gains
+from jaxcsdac.train.config import TrainConfig
 from jaxcsdac.train.loop import (
     EPISODE_FIELDS,
     Trainer,
     TrainState,
     episode_increments,
     episode_summary,
+    make_train,
 )
 from jaxcsdac.train.records import read_metrics
-from jaxcsdac.train.run import load_run
+from jaxcsdac.train.run import load_config, load_run
 from jaxcsdac.train.run_folder import RunFolder
 
 Policy = Callable[[ICPSState, jax.Array], ICPSAction]
@@ -366,9 +374,38 @@ def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes
     return summary
 
 
+# The key of each env's constraint bound: it enters C alone (and the displaced starts).
+CONSTRAINT_BOUND = {"ant": "speed_limit", "cartpole": "constraint_x"}
+
+
+def rebound_run(run_dir: str, bound: float, out_dir: str) -> tuple[Trainer, TrainState, int]:
+    """A trained run's policy in its env with another constraint bound, and a new run folder
+    ``out_dir`` for its test (its config with the bound changed, its training metrics
+    copied). Only the unconstrained ablation (``lyapunov=false``) trains the same policy
+    whatever the bound, so only its runs are accepted."""
+    cfg = load_config(run_dir)
+    key = CONSTRAINT_BOUND[cfg.env]
+    if cfg.agent.lyapunov:
+        raise ConfigError(f"{key}: {run_dir} trained with lambda (lyapunov=true), whose "
+                          f"policy depends on the bound; train it at {key}={bound} instead")
+    if os.path.abspath(out_dir) == os.path.abspath(run_dir):
+        raise ConfigError("out_dir: must differ from run_dir (its eval.json is kept)")
+    new = TrainConfig.from_flat({**cfg.to_flat(), key: bound, "run_dir": out_dir,
+                                 "resume": False})
+    folder = RunFolder(out_dir)
+    if os.path.exists(folder.eval):
+        raise ConfigError(f"out_dir: {out_dir!r} already holds a test; choose another")
+    _, ts, step = load_run(run_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    folder.save_config(new)
+    shutil.copyfile(RunFolder(run_dir).metrics, folder.metrics)
+    return make_train(new), ts, step
+
+
 def main(argv: list[str]) -> int:
     args = parse_overrides(argv)
-    known = ("run_dir", "episodes", "recovery_episodes", "deterministic", "seed")
+    known = ("run_dir", "episodes", "recovery_episodes", "deterministic", "seed", "out_dir",
+             *sorted(set(CONSTRAINT_BOUND.values())))
     unknown = set(args) - set(known)
     if unknown:
         raise ConfigError(f"unknown evaluate key {sorted(unknown)[0]!r}; known: "
@@ -383,10 +420,26 @@ def main(argv: list[str]) -> int:
     check_type("deterministic", deterministic, bool)
     seed = args.get("seed", EVAL_SEED)
     check_positive_int("seed", seed, minimum=0)
-    trainer, ts, step = load_run(str(args["run_dir"]))
-    summary = evaluate_run(trainer, ts, str(args["run_dir"]), episodes,
+    bounds = [k for k in set(CONSTRAINT_BOUND.values()) if k in args]
+    run_dir = out_dir = str(args["run_dir"])
+    if bounds or "out_dir" in args:
+        if not bounds or "out_dir" not in args:
+            raise ConfigError("out_dir: a test under another bound needs both the bound "
+                              f"({' or '.join(sorted(set(CONSTRAINT_BOUND.values())))}) and "
+                              "out_dir, the folder it is written to")
+        env = load_config(run_dir).env
+        if bounds != [CONSTRAINT_BOUND[env]]:
+            raise ConfigError(f"{bounds[0]}: not the bound of env={env} "
+                              f"({CONSTRAINT_BOUND[env]})")
+        bound = args[bounds[0]]
+        check_type(bounds[0], bound, (int, float))
+        out_dir = str(args["out_dir"])
+        trainer, ts, step = rebound_run(run_dir, float(bound), out_dir)
+    else:
+        trainer, ts, step = load_run(run_dir)
+    summary = evaluate_run(trainer, ts, out_dir, episodes,
                            seed=seed, deterministic=deterministic,
-                           metrics_rows=read_metrics(str(args["run_dir"])),
+                           metrics_rows=read_metrics(run_dir),
                            recovery_episodes=recovery_episodes)
     print(format_table(summary, f"{trainer.cfg.env}: {episodes} test episodes, "
                                 f"checkpoint iteration {step}"))

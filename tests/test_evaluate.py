@@ -214,3 +214,66 @@ def test_the_allocator_audits_at_its_margin_and_the_users_rows_add_up(tmp_path):
     s2 = summarize(jax.tree.map(np.asarray, per2), env.episode_length)
     assert s2["power_ratio"] == pytest.approx(2.0, rel=1e-4)
     assert s2["mean"]["embb_qos_ratio"] == s["mean"]["embb_qos_ratio"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_lambda_zero_trains_one_policy_at_any_bound_and_is_tested_at_another(tmp_path):
+    """lyapunov=false: the bound enters C alone, so two runs at two bounds learn the same
+    parameters; ``evaluate constraint_x=... out_dir=...`` tests that policy at another bound
+    into a new folder (same episodes, more violations at a tighter bound)."""
+    from support import TINY
+
+    from jaxcsdac.evaluate import main
+    from jaxcsdac.train.run import load_config, resolve_config, train_run
+
+    base = {**TINY, "lyapunov": False, "displaced_fraction": 0.0}
+    runs = {}
+    for x in (1.1, 0.3):
+        cfg = resolve_config({**base, "constraint_x": x, "run_dir": str(tmp_path / f"x{x}")})
+        runs[x] = train_run(cfg)["state"].params
+    for name in runs[1.1]:  # bit for bit, but Gamma_C: it learns C, which the bound moves
+        same = [np.array_equal(a, b) for a, b in zip(jax.tree.leaves(runs[1.1][name]),
+                                                      jax.tree.leaves(runs[0.3][name]),
+                                                      strict=True)]
+        assert all(same) == (name != "gamma_c"), name
+    out = tmp_path / "at0.05"
+    assert main([f"run_dir={tmp_path / 'x1.1'}", "constraint_x=0.05", f"out_dir={out}",
+                 "episodes=4", "recovery_episodes=0"]) == 0
+    cfg = load_config(str(out))  # a test folder: the config and metrics, no checkpoint
+    assert cfg.env_kwargs["constraint_x"] == 0.05 and not cfg.agent.lyapunov
+    near = json.loads((out / "eval.json").read_text())
+    assert main([f"run_dir={tmp_path / 'x1.1'}", "episodes=4", "recovery_episodes=0"]) == 0
+    far = json.loads((tmp_path / "x1.1" / "eval.json").read_text())
+    assert near["mean"]["episode_length"] == far["mean"]["episode_length"]
+    assert near["mean"]["violations"] >= far["mean"]["violations"]
+    assert (out / "metrics.jsonl").read_text() == (tmp_path / "x1.1" / "metrics.jsonl").read_text()
+
+
+def test_a_test_at_another_bound_refuses_a_run_trained_with_lambda(tmp_path, capsys):
+    """Refused in one line before any checkpoint is read: a run trained with lambda (its
+    policy depends on the bound), half a request, the other env's bound, out_dir = run_dir."""
+    from support import TINY
+
+    from jaxcsdac.cli import run_cli
+    from jaxcsdac.evaluate import main
+    from jaxcsdac.train.run import resolve_config
+    from jaxcsdac.train.run_folder import RunFolder
+
+    folders = {}
+    for name, lyapunov in (("lam", True), ("free", False)):
+        folders[name] = tmp_path / name
+        folders[name].mkdir()
+        RunFolder(str(folders[name])).save_config(resolve_config(
+            {**TINY, "lyapunov": lyapunov, "run_dir": str(folders[name])}))
+    lam, free = folders["lam"], folders["free"]
+    for args, key in (([f"run_dir={lam}", "constraint_x=0.5", f"out_dir={tmp_path / 'o'}"],
+                       "lyapunov=true"),
+                      ([f"run_dir={free}", "constraint_x=0.5"], "out_dir"),
+                      ([f"run_dir={free}", "speed_limit=1.0", f"out_dir={tmp_path / 'o'}"],
+                       "speed_limit"),
+                      ([f"run_dir={free}", "constraint_x=0.5", f"out_dir={free}"], "out_dir")):
+        assert run_cli(main, args) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and key in err[0], err
+    assert not (tmp_path / "o").exists()
