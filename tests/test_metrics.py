@@ -41,8 +41,9 @@ def test_aggregate_means_and_stds_over_seeds():
 def test_episode_summary_per_step_means():
     sums = {"control_return": 10.0, "base_return": 8.0, "network_return": 5.0,
             "episode_length": 4.0, "updates": 2.0, "delivered_updates": 2.0,
-            "violations": 1.0, "tx_energy": 2.0, "bs_energy": 4.0, "qos": 3.0}
+            "violations": 1.0, "tx_energy": 2.0, "bs_energy": 4.0, "qos": 3.0, "speed": 6.0}
     out = episode_summary(sums)
+    assert out["mean_speed"] == pytest.approx(1.5)
     assert out["mean_power_w"] == pytest.approx(0.5)
     assert out["mean_bs_power_w"] == pytest.approx(1.0)
     assert out["qos_ratio"] == pytest.approx(0.75)
