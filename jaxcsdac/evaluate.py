@@ -378,13 +378,15 @@ def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes
 CONSTRAINT_BOUND = {"ant": "speed_limit", "cartpole": "constraint_x"}
 
 
-def rebound_run(run_dir: str, bound: float, out_dir: str) -> tuple[Trainer, TrainState, int]:
+def rebound_run(run_dir: str, key: str, bound: float, out_dir: str
+                ) -> tuple[Trainer, TrainState, int]:
     """A trained run's policy in its env with another constraint bound, and a new run folder
     ``out_dir`` for its test (its config with the bound changed, its training metrics
     copied). Only the unconstrained ablation (``lyapunov=false``) trains the same policy
     whatever the bound, so only its runs are accepted."""
     cfg = load_config(run_dir)
-    key = CONSTRAINT_BOUND[cfg.env]
+    if key != CONSTRAINT_BOUND[cfg.env]:
+        raise ConfigError(f"{key}: not the bound of env={cfg.env} ({CONSTRAINT_BOUND[cfg.env]})")
     if cfg.agent.lyapunov:
         raise ConfigError(f"{key}: {run_dir} trained with lambda (lyapunov=true), whose "
                           f"policy depends on the bound; train it at {key}={bound} instead")
@@ -427,14 +429,12 @@ def main(argv: list[str]) -> int:
             raise ConfigError("out_dir: a test under another bound needs both the bound "
                               f"({' or '.join(sorted(set(CONSTRAINT_BOUND.values())))}) and "
                               "out_dir, the folder it is written to")
-        env = load_config(run_dir).env
-        if bounds != [CONSTRAINT_BOUND[env]]:
-            raise ConfigError(f"{bounds[0]}: not the bound of env={env} "
-                              f"({CONSTRAINT_BOUND[env]})")
+        if len(bounds) > 1:
+            raise ConfigError(f"{bounds[1]}: one bound at a time, got {', '.join(bounds)}")
         bound = args[bounds[0]]
         check_type(bounds[0], bound, (int, float))
         out_dir = str(args["out_dir"])
-        trainer, ts, step = rebound_run(run_dir, float(bound), out_dir)
+        trainer, ts, step = rebound_run(run_dir, bounds[0], float(bound), out_dir)
     else:
         trainer, ts, step = load_run(run_dir)
     summary = evaluate_run(trainer, ts, out_dir, episodes,
