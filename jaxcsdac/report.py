@@ -352,15 +352,15 @@ def power_row(run_dir: str) -> dict:
     load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
     folder = RunFolder(run_dir)
     if os.path.exists(folder.grid_points):
-        seeds = [{**{k: r[k] for k in _POWER_MEANS}, **{k: r.get(k) for k in _POWER_SUMMARY}}
-                 for r in folder.read_point_rows()]
+        seeds = [{**{k: r[k] for k in _POWER_MEANS}, **{k: r.get(k) for k in _POWER_SUMMARY},
+                  "episodes": r["episodes"]} for r in folder.read_point_rows()]
     else:
         if not os.path.exists(folder.eval):
             raise SystemExit(f"error: {run_dir}: no eval.json and no grid points yet (a run "
                              "still training, or one killed before its evaluation)")
         ev = folder.read_json(folder.eval)
         seeds = [{**{k: ev["mean"][k] for k in _POWER_MEANS},
-                  **{k: ev.get(k) for k in _POWER_SUMMARY}}]
+                  **{k: ev.get(k) for k in _POWER_SUMMARY}, "episodes": ev["episodes"]}]
     if any(r["power_ratio"] is None for r in seeds):
         raise SystemExit(f"error: {run_dir}: evaluated before the downlink audit; "
                          f"re-run `python -m jaxcsdac.evaluate run_dir={run_dir}`")
@@ -368,6 +368,7 @@ def power_row(run_dir: str) -> dict:
     updates = sum(r["updates"] for r in seeds)
     return {
         "seeds": len(seeds),
+        "episodes": sorted({r["episodes"] for r in seeds}),
         **{k: (statistics.fmean(col(k)), statistics.pstdev(col(k))) if col(k) else None
            for k in ("mean_power_w", "reference_power_w", "power_ratio", "urllc_margin_db",
                      "embb_margin_db", "updates")},
@@ -383,8 +384,10 @@ def power_table_markdown(runs: dict[str, str]) -> str:
              "worst seed's ratio | URLLC margin (dB) | eMBB margin (dB) | updates delivered "
              "| eMBB QoS - allocator's (worst seed) | updates |", "|---" * 11 + "|"]
 
+    episodes: set[int] = set()
     for label, run_dir in runs.items():
         r = _read_run(label, run_dir, power_row)
+        episodes.update(r["episodes"])
 
         def pm(v, fmt, one=r["seeds"] == 1):  # one seed: no spread over seeds to show
             if v is None:
@@ -398,8 +401,9 @@ def power_table_markdown(runs: dict[str, str]) -> str:
             f"{r['max_power_ratio']:.2f} | {pm(r['urllc_margin_db'], '{:.1f}')} | "
             f"{pm(r['embb_margin_db'], '{:.1f}')} | {delivered} | {r['qos_gap']:+.4f} | "
             f"{pm(r['updates'], '{:.1f}')} |")
-    lines += ["", "± over training seeds, each the mean of its 50 test episodes (none for a "
-              "single run). The "
+    counts = " or ".join(str(n) for n in sorted(episodes))
+    lines += ["", f"± over training seeds, each the mean of its {counts} test episodes (none "
+              "for a single run). The "
               "allocator's power is its minimum for each test step's channel and beta (the "
               "run's own trigger), so the ratio compares the downlink decisions alone; a "
               "margin is 10 log10(power / the least that meets the user's rate) over the "

@@ -184,6 +184,7 @@ def test_power_table_pools_seeds_and_refuses_an_unaudited_run(tmp_path, capsys):
     assert main(["power", str(page), "pw", f"g={grid}"]) == 0
     text = page.read_text()
     assert "| g | 2 | " in text and "| 2.00 ± 0.50 | 2.50 |" in text and "99.00%" in text
+    assert "each the mean of its 10 test episodes" in text  # the grid's own count, not 50
     old = single_run(tmp_path / "old", {}, [300], 0.0)  # an eval.json without the audit
     with pytest.raises(SystemExit, match="evaluated before the downlink audit"):
         power_row(old)
