@@ -11,11 +11,14 @@ CLI: ``python -m jaxcsdac.evaluate run_dir=DIR [episodes=50] [recovery_episodes=
 env's constraint (``speed_limit`` for Ant, ``constraint_x`` for cart-pole) and ``out_dir``,
 the same policy is tested under another bound into a new run folder: the ablation lambda = 0
 trains the same policy at any bound (lambda is 0 and the bound enters only C), so one run
-serves every limit.
+serves every limit. A grid folder's points are tested that way as a grid folder of their
+own (``grid_points.jsonl``, read by ``report table``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 import shutil
 from collections.abc import Callable
@@ -23,6 +26,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
 from jaxcsdac import plots
 from jaxcsdac.cli import parse_overrides, run_cli
@@ -32,6 +36,17 @@ from jaxcsdac.envs.allocation import audit
 from jaxcsdac.envs.icps import ICPSState
 from jaxcsdac.envs.ofdma import channel_gains
 from jaxcsdac.train.config import TrainConfig
+from jaxcsdac.train.grid import (
+    GridConfig,
+    GridPoint,
+    grid_mesh,
+    grid_points,
+    load_grid_batch,
+    point_inputs,
+    sharded,
+    trained_batch_size,
+)
+from jaxcsdac.train.host_loop import divergence
 from jaxcsdac.train.loop import (
     EPISODE_FIELDS,
     Trainer,
@@ -374,16 +389,57 @@ def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes
     return summary
 
 
+def evaluation_program(trainer: Trainer, mesh: Mesh, episodes: int) -> Callable:
+    """(stacked TrainState, Weights) -> per-episode metrics {name: (G, E)}, with under
+    "recovery" the displaced episodes' of the UUB recovery test; sharded as the training."""
+
+    def one(ts, weights):
+        policy = agent_policy(trainer, ts, deterministic=True)
+        per, _ = episode_rollouts(trainer.env, policy, jax.random.PRNGKey(EVAL_SEED),
+                                  episodes, weights)
+        per["recovery"] = recovery_rollouts(
+            trainer.env, policy, jax.random.PRNGKey(RECOVERY_SEED), episodes, weights)
+        return per
+
+    return sharded(one, mesh)
+
+
+def point_row(point: GridPoint, index: int, per: dict, rows: list[dict],
+              episode_length: int) -> dict:
+    """One grid_points.jsonl row: the point, its test summary, its recovery block and its
+    training's end (final return and lambda, divergence)."""
+    per = dict(per)
+    recovery = per.pop("recovery", None)
+    summary = summarize(per, episode_length)
+    row = {"point": index, **dataclasses.asdict(point),
+           "episodes": summary["episodes"],
+           "failed_episodes": summary["episodes"] - summary["full_length_episodes"],
+           "diverged": divergence(rows),
+           "final_return": rows[-1]["return"] if rows else None,
+           "final_lambda": rows[-1]["lambda"] if rows else None,
+           "last_violation_step": summary["last_violation_step"],
+           **{k: summary[k] for k in ("delivery_ratio", "power_ratio", "urllc_margin_db",
+                                      "embb_margin_db")}}
+    for k in EVAL_METRICS:
+        v = summary["mean"][k]
+        row[k] = v if math.isfinite(v) else None
+    if recovery is not None:
+        block = recovery_summary(recovery, episode_length, rows=False)
+        block["mean"] = {k: (v if math.isfinite(v) else None)
+                         for k, v in block["mean"].items()}
+        row["recovery"] = block
+    return row
+
+
 # The key of each env's constraint bound: it enters C alone (and the displaced starts).
 CONSTRAINT_BOUND = {"ant": "speed_limit", "cartpole": "constraint_x"}
 
 
-def rebound_run(run_dir: str, key: str, bound: float, out_dir: str
-                ) -> tuple[Trainer, TrainState, int]:
-    """A trained run's policy in its env with another constraint bound, and a new run folder
-    ``out_dir`` for its test (its config with the bound changed, its training metrics
-    copied). Only the unconstrained ablation (``lyapunov=false``) trains the same policy
-    whatever the bound, so only its runs are accepted."""
+def rebound_config(run_dir: str, key: str, bound: float, out_dir: str) -> TrainConfig:
+    """A trained run's config with the constraint bound ``key`` set to ``bound`` and its
+    run_dir ``out_dir``, where the test under that bound is written. Only the unconstrained
+    ablation (``lyapunov=false``) trains the same policy whatever the bound, so only its
+    runs are accepted."""
     cfg = load_config(run_dir)
     if key != CONSTRAINT_BOUND[cfg.env]:
         raise ConfigError(f"{key}: not the bound of env={cfg.env} ({CONSTRAINT_BOUND[cfg.env]})")
@@ -392,16 +448,67 @@ def rebound_run(run_dir: str, key: str, bound: float, out_dir: str
                           f"policy depends on the bound; train it at {key}={bound} instead")
     if os.path.abspath(out_dir) == os.path.abspath(run_dir):
         raise ConfigError("out_dir: must differ from run_dir (its eval.json is kept)")
-    new = TrainConfig.from_flat({**cfg.to_flat(), key: bound, "run_dir": out_dir,
-                                 "resume": False})
     folder = RunFolder(out_dir)
-    if os.path.exists(folder.eval):
+    if os.path.exists(folder.eval) or os.path.exists(folder.grid_points):
         raise ConfigError(f"out_dir: {out_dir!r} already holds a test; choose another")
+    return TrainConfig.from_flat({**cfg.to_flat(), key: bound, "run_dir": out_dir,
+                                  "resume": False})
+
+
+def rebound_run(run_dir: str, key: str, bound: float, out_dir: str
+                ) -> tuple[Trainer, TrainState, int]:
+    """A trained run's policy in its env with another constraint bound (``rebound_config``),
+    and a new run folder ``out_dir`` for its test (that config, the training metrics
+    copied)."""
+    new = rebound_config(run_dir, key, bound, out_dir)
     _, ts, step = load_run(run_dir)
+    folder = RunFolder(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     folder.save_config(new)
     shutil.copyfile(RunFolder(run_dir).metrics, folder.metrics)
     return make_train(new), ts, step
+
+
+def rebound_grid(run_dir: str, key: str, bound: float, out_dir: str,
+                 episodes: int) -> list[dict]:
+    """Every point of a trained grid folder tested under another constraint bound
+    (``rebound_config``), as a grid folder ``out_dir``: its config, grid.yaml, timing.json
+    and the batches' training logs copied, and ``grid_points.jsonl`` (``point_row``) from
+    the test episodes and the recovery test of the new bound. Returns those rows."""
+    new = rebound_config(run_dir, key, bound, out_dir)
+    src, folder = RunFolder(run_dir), RunFolder(out_dir)
+    batch = trained_batch_size(run_dir)
+    if batch is None or not os.path.exists(src.grid_points):
+        raise ConfigError(f"run_dir: {run_dir!r} holds no finished grid batch")
+    grid = GridConfig.from_flat(src.read_yaml(src.grid_config))
+    points = grid_points(new, grid)
+    trained = {r["point"] for r in src.read_point_rows()}
+    trainer = make_train(new)
+    mesh = grid_mesh(1)
+    evaluate = evaluation_program(trainer, mesh, episodes)
+    os.makedirs(out_dir, exist_ok=True)
+    folder.save_config(new)
+    for name in (src.grid_config, src.timing):
+        shutil.copyfile(name, os.path.join(out_dir, os.path.basename(name)))
+    rows = []
+    for b0 in range(0, len(points), batch):
+        idx = [i for i in range(b0, min(b0 + batch, len(points))) if i in trained]
+        if not idx:
+            continue
+        b = b0 // batch
+        os.makedirs(folder.batch(b).path, exist_ok=True)
+        shutil.copyfile(src.batch(b).metrics, folder.batch(b).metrics)
+        history = read_metrics(src.batch(b).path)
+        ts, _ = load_grid_batch(run_dir, b, trainer)
+        padded = [points[min(i, len(points) - 1)] for i in range(b0, b0 + batch)]
+        _, weights = point_inputs(padded, mesh)
+        per = evaluate(ts, weights)
+        batch_rows = [point_row(points[i], i, jax.tree.map(lambda v, s=i - b0: v[s], per),
+                                [r for r in history if r["slot"] == i - b0],
+                                trainer.env.episode_length) for i in idx]
+        folder.append_point_rows(batch_rows)
+        rows += batch_rows
+    return rows
 
 
 def main(argv: list[str]) -> int:
@@ -434,6 +541,14 @@ def main(argv: list[str]) -> int:
         bound = args[bounds[0]]
         check_type(bounds[0], bound, (int, float))
         out_dir = str(args["out_dir"])
+        if os.path.exists(RunFolder(run_dir).grid_config):
+            rows = rebound_grid(run_dir, bounds[0], float(bound), out_dir, episodes)
+            print(f"{out_dir}: {len(rows)} grid points tested at {bounds[0]}={bound}, "
+                  f"{episodes} episodes each")
+            for r in rows:
+                print(f"  point {r['point']} (seed {r['seed']}): {r['violations']:.1f} "
+                      f"violating steps per episode, {r['failed_episodes']} failed episodes")
+            return 0
         trainer, ts, step = rebound_run(run_dir, bounds[0], float(bound), out_dir)
     else:
         trainer, ts, step = load_run(run_dir)

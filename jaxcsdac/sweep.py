@@ -11,90 +11,33 @@ CLI: ``python -m jaxcsdac.train env=cartpole grid.mu1=logspace(0.01,100,25) grid
 from __future__ import annotations
 
 import csv
-import dataclasses
-import math
 import os
 import time
 from collections.abc import Callable
 
 import jax
 import numpy as np
-from jax.sharding import Mesh
 from tqdm import tqdm
 
 from jaxcsdac import plots
 from jaxcsdac.config import ConfigError
-from jaxcsdac.evaluate import (
-    EVAL_METRICS,
-    EVAL_SEED,
-    RECOVERY_SEED,
-    agent_policy,
-    episode_rollouts,
-    recovery_rollouts,
-    recovery_summary,
-    summarize,
-)
+from jaxcsdac.evaluate import evaluation_program, point_row
 from jaxcsdac.metrics import aggregate, pareto_rows, weight_key
 from jaxcsdac.train import processes
 from jaxcsdac.train.config import TrainConfig
 from jaxcsdac.train.grid import (
     GridConfig,
-    GridPoint,
     GridPrograms,
     batch_layout,
     check_grid_resume,
     grid_mesh,
     grid_points,
     resumed_batch_layout,
-    sharded,
     train_batch,
 )
-from jaxcsdac.train.host_loop import divergence
-from jaxcsdac.train.loop import Trainer, make_train
+from jaxcsdac.train.loop import make_train
 from jaxcsdac.train.records import host_cpu
 from jaxcsdac.train.run_folder import RunFolder, prepare_run_folder
-
-
-def evaluation_program(trainer: Trainer, mesh: Mesh, episodes: int) -> Callable:
-    """(stacked TrainState, Weights) -> per-episode metrics {name: (G, E)}, with under
-    "recovery" the displaced episodes' of the UUB recovery test; sharded as the training."""
-
-    def one(ts, weights):
-        policy = agent_policy(trainer, ts, deterministic=True)
-        per, _ = episode_rollouts(trainer.env, policy, jax.random.PRNGKey(EVAL_SEED),
-                                  episodes, weights)
-        per["recovery"] = recovery_rollouts(
-            trainer.env, policy, jax.random.PRNGKey(RECOVERY_SEED), episodes, weights)
-        return per
-
-    return sharded(one, mesh)
-
-
-def point_row(point: GridPoint, index: int, per: dict, rows: list[dict],
-              episode_length: int) -> dict:
-    """One grid_points.jsonl row: the point, its test summary, its recovery block and its
-    training's end (final return and lambda, divergence)."""
-    per = dict(per)
-    recovery = per.pop("recovery", None)
-    summary = summarize(per, episode_length)
-    row = {"point": index, **dataclasses.asdict(point),
-           "episodes": summary["episodes"],
-           "failed_episodes": summary["episodes"] - summary["full_length_episodes"],
-           "diverged": divergence(rows),
-           "final_return": rows[-1]["return"] if rows else None,
-           "final_lambda": rows[-1]["lambda"] if rows else None,
-           "last_violation_step": summary["last_violation_step"],
-           **{k: summary[k] for k in ("delivery_ratio", "power_ratio", "urllc_margin_db",
-                                      "embb_margin_db")}}
-    for k in EVAL_METRICS:
-        v = summary["mean"][k]
-        row[k] = v if math.isfinite(v) else None
-    if recovery is not None:
-        block = recovery_summary(recovery, episode_length, rows=False)
-        block["mean"] = {k: (v if math.isfinite(v) else None)
-                         for k, v in block["mean"].items()}
-        row["recovery"] = block
-    return row
 
 
 def write_csv(path: str, rows: list[dict]) -> None:

@@ -277,3 +277,43 @@ def test_a_test_at_another_bound_refuses_a_run_trained_with_lambda(tmp_path, cap
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and key in err[0], err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_lambda_zero_grid_is_tested_at_another_bound_point_by_point(tmp_path):
+    """``evaluate constraint_x=... out_dir=...`` on a grid folder: every point's policy tested
+    again, into a grid folder that ``report table`` reads. At the grid's own bound the rows
+    are the grid's own; at a tighter one the same episodes (same policy, same test key)
+    violate at least as often."""
+    from support import TINY
+
+    from jaxcsdac.evaluate import main
+    from jaxcsdac.report import run_row
+    from jaxcsdac.sweep import grid_run
+    from jaxcsdac.train.grid import GridConfig
+    from jaxcsdac.train.run import load_config, resolve_config
+    from jaxcsdac.train.run_folder import RunFolder
+
+    src = str(tmp_path / "grid")
+    x = 0.3
+    cfg = resolve_config({**TINY, "lyapunov": False, "constraint_x": x, "run_dir": src})
+    grid_run(cfg, GridConfig.from_flat({"seeds": 2, "batch_size": 1, "devices": 1}))
+    own = RunFolder(src).read_point_rows()
+    for bound, out in ((x, tmp_path / "same"), (0.05, tmp_path / "tight")):
+        assert main([f"run_dir={src}", f"constraint_x={bound}", f"out_dir={out}",
+                     f"episodes={cfg.eval_episodes}"]) == 0
+        assert load_config(str(out)).env_kwargs["constraint_x"] == bound
+        rows = RunFolder(str(out)).read_point_rows()
+        assert [r["seed"] for r in rows] == [r["seed"] for r in own] == [cfg.seed, cfg.seed + 1]
+        for new, old in zip(rows, own, strict=True):
+            assert new["episode_length"] == old["episode_length"]
+            assert new["final_lambda"] == old["final_lambda"] == 0.0
+            if bound == x:
+                assert new["violations"] == old["violations"]
+                assert new["recovery"] == old["recovery"]
+            else:
+                assert new["violations"] >= old["violations"]
+    tight, same = run_row(str(tmp_path / "tight")), run_row(str(tmp_path / "same"))
+    assert tight["violations"][0] >= same["violations"][0]
+    assert tight["violations"][0] > 0  # 5 cm: a cart that never leaves it is not this test

@@ -390,6 +390,22 @@ def point_metrics(run_dir: str, point: int = 0) -> list[dict]:
     return [r for r in read_metrics(RunFolder(run_dir).batch(b).path) if r["slot"] == slot]
 
 
+def load_grid_batch(run_dir: str, batch_index: int, trainer: Trainer
+                    ) -> tuple[TrainState, int]:
+    """The stacked TrainState (leaves (B, ...)) of one batch of a grid run folder, from its
+    latest checkpoint, restored into ``trainer``'s structure: (state, iteration)."""
+    batch = _batch_size(run_dir)
+    keys = jnp.stack([jax.random.PRNGKey(0)] * batch)
+    w = Weights.create(*([jnp.zeros(batch)] * 3))
+    abstract = jax.eval_shape(jax.vmap(trainer.init), keys, w)
+    ckpt = Checkpoints(RunFolder(run_dir).batch(batch_index).checkpoints)
+    try:
+        step, ts, _ = ckpt.restore_latest(abstract)
+    finally:
+        ckpt.close()
+    return ts, step
+
+
 def load_grid_point(run_dir: str, point: int) -> tuple[Trainer, TrainState, int]:
     """The trainer and final TrainState of one grid point of a finished (or interrupted)
     grid run, for evaluation or figures: (trainer, state, iteration)."""
@@ -399,20 +415,14 @@ def load_grid_point(run_dir: str, point: int) -> tuple[Trainer, TrainState, int]
     points = grid_points(cfg, grid)
     if not 0 <= point < len(points):
         raise ConfigError(f"point: {point} is not in this grid of {len(points)} points")
-    batch = _batch_size(run_dir)
     trainer = make_train(cfg)
-    b, slot = divmod(point, batch)
-    keys = jnp.stack([jax.random.PRNGKey(0)] * batch)
-    w = Weights.create(*([jnp.zeros(batch)] * 3))
-    abstract = jax.eval_shape(jax.vmap(trainer.init), keys, w)
-    ckpt = Checkpoints(folder.batch(b).checkpoints)
-    step, ts, _ = ckpt.restore_latest(abstract)
-    ckpt.close()
+    b, slot = divmod(point, _batch_size(run_dir))
+    ts, step = load_grid_batch(run_dir, b, trainer)
     return trainer, jax.tree.map(lambda x: x[slot], ts), step
 
 
 __all__ = ["GridConfig", "GridPoint", "GridPrograms", "batch_layout", "check_grid_resume",
            "resumed_batch_layout", "trained_batch_size",
-           "default_host_devices", "grid_mesh", "grid_points", "load_grid_point",
+           "default_host_devices", "grid_mesh", "grid_points", "load_grid_batch", "load_grid_point",
            "point_inputs", "point_metrics", "request_host_devices", "sharded",
            "split_grid_overrides", "train_batch", "train_grid_batch"]
