@@ -43,6 +43,7 @@ from jaxcsdac.train.grid import (
     grid_points,
     load_grid_batch,
     point_inputs,
+    point_metrics,
     sharded,
     trained_batch_size,
 )
@@ -498,14 +499,13 @@ def rebound_grid(run_dir: str, key: str, bound: float, out_dir: str,
         b = b0 // batch
         os.makedirs(folder.batch(b).path, exist_ok=True)
         shutil.copyfile(src.batch(b).metrics, folder.batch(b).metrics)
-        history = read_metrics(src.batch(b).path)
         ts, _ = load_grid_batch(run_dir, b, trainer)
         padded = [points[min(i, len(points) - 1)] for i in range(b0, b0 + batch)]
         _, weights = point_inputs(padded, mesh)
         per = evaluate(ts, weights)
         batch_rows = [point_row(points[i], i, jax.tree.map(lambda v, s=i - b0: v[s], per),
-                                [r for r in history if r["slot"] == i - b0],
-                                trainer.env.episode_length) for i in idx]
+                                point_metrics(run_dir, i), trainer.env.episode_length)
+                      for i in idx]
         folder.append_point_rows(batch_rows)
         rows += batch_rows
     return rows
