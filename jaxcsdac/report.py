@@ -4,11 +4,12 @@ docs' tables come from the command shown beside them, never typed by hand.
 ``python -m jaxcsdac.report PAGE.md NAME SOURCE`` replaces the text between
 ``<!-- BEGIN results:NAME -->`` and ``<!-- END results:NAME -->`` with SOURCE's table (a run
 folder's eval.json, a grid run folder's grid.csv, or a benchmark's Markdown file);
-``python -m jaxcsdac.report compare OUT.png LABEL=RUN_DIR ...`` draws their learning curves
-side by side; ``python -m jaxcsdac.report table PAGE.md NAME LABEL=RUN_DIR ...`` writes one
-row per run (single or grid) into block NAME; ``... power PAGE.md NAME LABEL=RUN_DIR ...`` the
-same with the downlink's columns (power against the allocator's); ``python -m jaxcsdac.report
-keys docs/config.md`` writes the table of config keys.
+``python -m jaxcsdac.report compare OUT.png LABEL=RUN_DIR ... [keys=[METRIC,...]]`` draws their
+learning curves side by side (the default panels, or the training-log metrics named);
+``python -m jaxcsdac.report table PAGE.md NAME LABEL=RUN_DIR ...`` writes one row per run
+(single or grid) into block NAME; ``... power PAGE.md NAME LABEL=RUN_DIR ...`` the same with
+the downlink's columns (power against the allocator's); ``python -m jaxcsdac.report keys
+docs/config.md`` writes the table of config keys.
 """
 
 from __future__ import annotations
@@ -269,6 +270,21 @@ def labelled_runs(args: list[str]) -> dict[str, str]:
     return runs
 
 
+def compare_keys(args: list[str]) -> tuple[list[str] | None, list[str]]:
+    """``compare``'s arguments split into its ``keys=[a,b,...]`` option (the training-log
+    metrics to draw, one panel each; None: the default panels) and the LABEL=RUN_DIR rest."""
+    keys, rest = None, []
+    for a in args:
+        if a.startswith("keys="):
+            body = a[len("keys="):].strip().strip("[]")
+            keys = [k.strip() for k in body.split(",") if k.strip()]
+            if not keys:
+                raise SystemExit(f"error: {a!r}: expected keys=[METRIC,...]")
+        else:
+            rest.append(a)
+    return keys, rest
+
+
 def _read_run(label: str, run_dir: str, read):
     """read(run_dir), with a folder that is no run's (load_config's ConfigError) reported
     as one line naming the argument, not as a traceback."""
@@ -431,12 +447,18 @@ def write_block(page: str, name: str, body: str) -> None:
 
 def main(argv: list[str]) -> int:
     if argv and argv[0] == "compare" and len(argv) >= 3:
-        runs = labelled_runs(argv[2:])
+        keys, rest = compare_keys(argv[2:])
         curves = {}
-        for label, run_dir in runs.items():
+        for label, run_dir in labelled_runs(rest).items():
             for sub, rows in _read_run(label, run_dir, run_curves).items():
                 curves[f"{label} {sub}".strip()] = rows
-        plots.compare_curves(curves, argv[1])
+        if keys is not None:
+            logged = {k for rows in curves.values() for r in rows for k in r}
+            missing = [k for k in keys if k not in logged]
+            if missing:
+                raise SystemExit(f"error: keys: {missing[0]!r} is in no run's training log; "
+                                 f"logged: {', '.join(sorted(logged))}")
+        plots.compare_curves(curves, argv[1], keys)
         return 0
     if argv and argv[0] == "table" and len(argv) >= 4:
         write_block(argv[1], argv[2], runs_table_markdown(labelled_runs(argv[3:])))
@@ -449,7 +471,8 @@ def main(argv: list[str]) -> int:
         return 0
     if len(argv) != 3:
         print("usage: python -m jaxcsdac.report PAGE.md NAME RUN_DIR | keys docs/config.md | "
-              "compare OUT.png LABEL=RUN_DIR ... | table PAGE.md NAME LABEL=RUN_DIR ... | "
+              "compare OUT.png LABEL=RUN_DIR ... [keys=[METRIC,...]] | "
+              "table PAGE.md NAME LABEL=RUN_DIR ... | "
               "power PAGE.md NAME LABEL=RUN_DIR ...",
               file=sys.stderr)
         return 2

@@ -106,6 +106,20 @@ def test_compare_draws_labels_with_equals_and_refuses_a_missing_folder(tmp_path)
         main(["compare", str(out), f"x={tmp_path / 'nothing'}"])
 
 
+def test_compare_draws_the_named_training_metrics_and_refuses_one_never_logged(tmp_path):
+    one = single_run(tmp_path / "one", {}, [300], 1.0)
+    (tmp_path / "one" / "metrics.jsonl").write_text("".join(
+        json.dumps({"env_steps": 8192 * (i + 1), "return": float(i), "update_rate": 0.5,
+                    "entropy_h0": 0.1}) + "\n" for i in range(3)))
+    out = tmp_path / "release.png"
+    assert main(["compare", str(out), f"a={one}", "keys=[update_rate, entropy_h0]"]) == 0
+    assert out.stat().st_size > 0
+    with pytest.raises(SystemExit, match="'send_floor' is in no run's training log"):
+        main(["compare", str(out), f"a={one}", "keys=[update_rate,send_floor]"])
+    with pytest.raises(SystemExit, match="expected keys="):
+        main(["compare", str(out), f"a={one}", "keys=[]"])
+
+
 def _block(recovered, episodes, max_steps):
     """A pooled-form UUB recovery block as eval.json / grid rows hold it."""
     return {"episodes": episodes, "recovered": recovered, "failed": episodes - recovered,
