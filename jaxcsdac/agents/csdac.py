@@ -102,6 +102,12 @@ class AgentConfig:
     # learns on sent inputs before pi_H0 may stop sending (the passive trap). 0: no warm start
     send_floor_start: float = 0.0
     send_floor_decay: float = 0.0
+    # the floor's mirror image: during collection beta = 0 is forced with probability
+    # hold_floor at every iteration (P(beta = 1) = f + (1 - f - hold_floor) pi_H0(1), with
+    # the PPO ratio against it), so that pi_L0 learns its gait with the ZOH holding its
+    # input on some steps, not only on sent inputs (the gait learned on sent inputs alone
+    # breaks when the trigger starts to hold: docs/ant.md). 0: no forced holds
+    hold_floor: float = 0.0
     power_init: float = 0.6  # initial mean unit power level (0.6: about +2 dBm)
     u_log_std: float = -0.5
     power_log_std: float = -3.0
@@ -233,8 +239,8 @@ class CSDACAgent:
     @property
     def floored(self) -> bool:
         """True when collection draws beta from a send floor at some point of the run."""
-        return self.cfg.send_floor > 0.0 or (self.cfg.send_floor_start > 0.0
-                                             and self.cfg.send_floor_decay > 0.0)
+        return (self.cfg.send_floor > 0.0 or self.cfg.hold_floor > 0.0
+                or (self.cfg.send_floor_start > 0.0 and self.cfg.send_floor_decay > 0.0))
 
     def send_floor_at(self, progress: jax.Array) -> jax.Array:
         """The send floor at ``progress`` = iteration / iterations in [0, 1): send_floor_start
@@ -248,14 +254,20 @@ class CSDACAgent:
 
     def behaviour_trigger_logits(self, logits0: jax.Array, floor=None) -> jax.Array:
         """The logits beta is drawn from during collection: pi_H0's, or with a send floor f
-        (``floor``, else ``send_floor``) the mixture P(beta = 1) = f + (1 - f) pi_H0(1)
+        (``floor``, else ``send_floor``) and the hold floor h the mixture
+        P(beta = 1) = f + (1 - f - h) pi_H0(1), P(beta = 0) = h + (1 - f - h) pi_H0(0)
         (log-probabilities, (..., 2))."""
         if not self.floored:
             return logits0
         f = jnp.float32(self.cfg.send_floor) if floor is None else floor
         logp = jax.nn.log_softmax(logits0)
-        return jnp.stack([jnp.log1p(-f) + logp[..., 0],
-                          jnp.logaddexp(jnp.log(f), jnp.log1p(-f) + logp[..., 1])], -1)
+        h = self.cfg.hold_floor
+        if h == 0.0:
+            return jnp.stack([jnp.log1p(-f) + logp[..., 0],
+                              jnp.logaddexp(jnp.log(f), jnp.log1p(-f) + logp[..., 1])], -1)
+        rest = jnp.log(1.0 - f - jnp.float32(h))
+        return jnp.stack([jnp.logaddexp(jnp.log(jnp.float32(h)), rest + logp[..., 0]),
+                          jnp.logaddexp(jnp.log(f), rest + logp[..., 1])], -1)
 
     def _control_input(self, obs0, beta):
         return jnp.concatenate([obs0, jnp.asarray(beta, obs0.dtype)[..., None]], -1)

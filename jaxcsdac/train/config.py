@@ -175,6 +175,7 @@ register_specs(AgentConfig, {
     "send_floor": Spec(ge=0.0, lt=1.0),
     "send_floor_start": Spec(ge=0.0, lt=1.0),
     "send_floor_decay": Spec(ge=0.0, le=1.0),
+    "hold_floor": Spec(ge=0.0, lt=1.0),
 })
 
 
@@ -184,6 +185,12 @@ def validate_agent(cfg: AgentConfig) -> None:
         raise ConfigError(f"send_floor_decay: 0 leaves send_floor_start = {cfg.send_floor_start} "
                           "unused; set the fraction of the run over which the floor falls "
                           "to send_floor (0 < send_floor_decay <= 1)")
+    if cfg.hold_floor > 0.0:
+        top = max(cfg.send_floor, cfg.send_floor_start)
+        if top + cfg.hold_floor >= 1.0:
+            raise ConfigError(f"hold_floor: {cfg.hold_floor} with a send floor of {top} leaves "
+                              "pi_H0 no share of the draw; the two floors must sum to less "
+                              "than 1 (lower send_floor_start or hold_floor)")
     if cfg.power_inversion and cfg.power_policy != "subcarrier":
         raise ConfigError(f"power_inversion: needs power_policy=subcarrier (the per-sub-carrier "
                           f"pi_L1 reads each sub-carrier's gain), got power_policy="

@@ -106,6 +106,33 @@ def test_send_floor_warm_start_falls_linearly_to_send_floor():
     assert not CSDACAgent(SIZES, AgentConfig(hidden=(16,))).floored
 
 
+def test_hold_floor_forces_holds_beside_the_send_floor():
+    """hold_floor h with send floor f: P(beta = 1) = f + (1 - f - h) pi_H0(1) by hand, the
+    draws follow it and record its log-prob; the greedy test trigger is pi_H0's argmax."""
+    agent = CSDACAgent(SIZES, AgentConfig(hidden=(16, 16), send_floor=0.2, hold_floor=0.3))
+    assert agent.floored
+    logits = jnp.array([[2.0, -1.0], [0.0, 0.0], [-4.0, 4.0]])
+    p1 = np.asarray(jax.nn.softmax(logits))[:, 1]
+    q = np.exp(np.asarray(jax.nn.log_softmax(agent.behaviour_trigger_logits(logits))))
+    np.testing.assert_allclose(q[:, 1], 0.2 + 0.5 * p1, rtol=1e-6)
+    np.testing.assert_allclose(q[:, 0], 0.3 + 0.5 * (1 - p1), rtol=1e-6)
+    # the floor passed in (the warm start's) replaces send_floor; holds alone with f = 0
+    q0 = np.exp(np.asarray(jax.nn.log_softmax(
+        agent.behaviour_trigger_logits(logits, jnp.float32(0.0)))))
+    np.testing.assert_allclose(q0[:, 1], 0.7 * p1, rtol=1e-5)
+
+    params = agent.init(jax.random.PRNGKey(0))
+    o0, o1, dec = decisions(agent, params, n=4096)
+    p_send = np.asarray(jax.nn.softmax(agent.trigger_logits(params, o0)))[:, 1]
+    want = 0.2 + 0.5 * p_send
+    assert abs(float(dec.beta.mean()) - want.mean()) < 4 * np.sqrt(0.25 / 4096)
+    recorded = np.where(np.asarray(dec.beta) == 1, want, 1.0 - want)
+    np.testing.assert_allclose(np.exp(np.asarray(dec.logp_h0)), recorded, rtol=1e-5)
+    greedy = jax.vmap(lambda a, b, k: agent.act(params, a, b, k, deterministic=True))(
+        o0[:64], o1[:64], jax.random.split(jax.random.PRNGKey(1), 64))
+    np.testing.assert_array_equal(np.asarray(greedy.beta), (p_send[:64] > 0.5).astype(int))
+
+
 def test_lambda_delay_holds_lambda_then_steps_it():
     """lambda_delay 0.3: before 30% of the run no PI step (lambda stays lambda_init); after
     it one step, integral + ki e and the proportional term on e_avg, by hand."""
