@@ -110,33 +110,44 @@ class NativeEngine:
             d = self._local.data = mujoco.MjData(self.model)
         return d
 
-    def _run(self, lo, hi, qpos, qvel, warm, ctrl, out):
-        d, n = self._data(), self.n_frames
-        oq, ov, ow, ox = out
+    # one env's state in and out as MuJoCo's own state vectors (mj_setState/mj_getState:
+    # one binding call each way instead of one per field, which hold the GIL)
+    _STATE_IN = (mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS
+                 | mujoco.mjtState.mjSTATE_QVEL | mujoco.mjtState.mjSTATE_WARMSTART
+                 | mujoco.mjtState.mjSTATE_CTRL)
+    _STATE_OUT = (mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL
+                  | mujoco.mjtState.mjSTATE_WARMSTART)
+
+    def _run(self, lo, hi, state, out, torso):
+        d, n, m = self._data(), self.n_frames, self.model
         for i in range(lo, hi):
-            d.time = 0.0
-            d.qpos[:] = qpos[i]
-            d.qvel[:] = qvel[i]
-            d.qacc_warmstart[:] = warm[i]
-            d.ctrl[:] = ctrl[i]
-            mujoco.mj_step(self.model, d, n)
-            oq[i], ov[i], ow[i], ox[i] = d.qpos, d.qvel, d.qacc_warmstart, d.xpos[_TORSO]
+            mujoco.mj_setState(m, d, state[i], self._STATE_IN)
+            mujoco.mj_step(m, d, n)
+            mujoco.mj_getState(m, d, out[i], self._STATE_OUT)
+            torso[i] = d.xpos[_TORSO]
 
     def step(self, qpos, qvel, warm, ctrl):
+        """(..., nq), (..., nv), (..., nv), (..., nu) float32 -> qpos, qvel, warm, the
+        torso's xpos (..., 3), float32."""
         lead = qpos.shape[:-1]
-        flat = [np.asarray(x, np.float64).reshape(-1, x.shape[-1])
-                for x in (qpos, qvel, warm, ctrl)]
-        b = flat[0].shape[0]
-        out = (np.empty((b, self.model.nq)), np.empty((b, self.model.nv)),
-               np.empty((b, self.model.nv)), np.empty((b, 3)))
+        nq, nv = self.model.nq, self.model.nv
+        parts = [np.asarray(x).reshape(-1, x.shape[-1]) for x in (qpos, qvel, warm, ctrl)]
+        b = parts[0].shape[0]
+        # the state vector's order is mjtState's: time, qpos, qvel, warm start, ctrl
+        state = np.concatenate([np.zeros((b, 1))] + parts, -1, dtype=np.float64)
+        out, torso = np.empty((b, nq + 2 * nv)), np.empty((b, 3))
         if self._pool is None or b < 2:
-            self._run(0, b, *flat, out)
+            self._run(0, b, state, out, torso)
         else:
             k = min(self.threads, b)
             bounds = [(b * j // k, b * (j + 1) // k) for j in range(k)]
-            for f in [self._pool.submit(self._run, lo, hi, *flat, out) for lo, hi in bounds]:
+            for f in [self._pool.submit(self._run, lo, hi, state, out, torso)
+                      for lo, hi in bounds]:
                 f.result()
-        return tuple(o.astype(np.float32).reshape(lead + o.shape[1:]) for o in out)
+        out = out.astype(np.float32)
+        return (out[:, :nq].reshape(lead + (nq,)), out[:, nq:nq + nv].reshape(lead + (nv,)),
+                out[:, nq + nv:].reshape(lead + (nv,)),
+                torso.astype(np.float32).reshape(lead + (3,)))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
