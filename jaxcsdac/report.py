@@ -26,6 +26,7 @@ import sys
 
 from jaxcsdac import plots
 from jaxcsdac.agents.csdac import AgentConfig
+from jaxcsdac.cli import parse_overrides
 from jaxcsdac.config import INT32_MAX, INT32_MIN, ConfigError, describe_field, field_specs
 from jaxcsdac.envs import env_configs, plant_config_class
 from jaxcsdac.envs.icps import ICPSConfig
@@ -275,13 +276,16 @@ def compare_keys(args: list[str]) -> tuple[list[str] | None, list[str]]:
     metrics to draw, one panel each; None: the default panels) and the LABEL=RUN_DIR rest."""
     keys, rest = None, []
     for a in args:
-        if a.startswith("keys="):
-            body = a[len("keys="):].strip().strip("[]")
-            keys = [k.strip() for k in body.split(",") if k.strip()]
-            if not keys:
-                raise SystemExit(f"error: {a!r}: expected keys=[METRIC,...]")
-        else:
+        if not a.startswith("keys="):
             rest.append(a)
+            continue
+        try:
+            value = parse_overrides([a])["keys"]
+        except ConfigError as e:
+            raise SystemExit(f"error: {e}") from None
+        keys = [str(k) for k in (value if isinstance(value, list) else [value])]
+        if not keys:
+            raise SystemExit(f"error: {a!r}: expected keys=[METRIC,...]")
     return keys, rest
 
 

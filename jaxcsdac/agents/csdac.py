@@ -261,13 +261,14 @@ class CSDACAgent:
             return logits0
         f = jnp.float32(self.cfg.send_floor) if floor is None else floor
         logp = jax.nn.log_softmax(logits0)
-        h = self.cfg.hold_floor
-        if h == 0.0:
-            return jnp.stack([jnp.log1p(-f) + logp[..., 0],
-                              jnp.logaddexp(jnp.log(f), jnp.log1p(-f) + logp[..., 1])], -1)
-        rest = jnp.log(1.0 - f - jnp.float32(h))
-        return jnp.stack([jnp.logaddexp(jnp.log(jnp.float32(h)), rest + logp[..., 0]),
-                          jnp.logaddexp(jnp.log(f), rest + logp[..., 1])], -1)
+        if self.cfg.hold_floor > 0.0:
+            h = jnp.float32(self.cfg.hold_floor)
+            rest = jnp.log(1.0 - f - h)  # log of pi_H0's share of the draw
+            hold = jnp.logaddexp(jnp.log(h), rest + logp[..., 0])
+        else:
+            rest = jnp.log1p(-f)
+            hold = rest + logp[..., 0]
+        return jnp.stack([hold, jnp.logaddexp(jnp.log(f), rest + logp[..., 1])], -1)
 
     def _control_input(self, obs0, beta):
         return jnp.concatenate([obs0, jnp.asarray(beta, obs0.dtype)[..., None]], -1)
