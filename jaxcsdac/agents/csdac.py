@@ -108,6 +108,10 @@ class AgentConfig:
     # input on some steps, not only on sent inputs (the gait learned on sent inputs alone
     # breaks when the trigger starts to hold: docs/ant.md). 0: no forced holds
     hold_floor: float = 0.0
+    # what the ZOH keeps after a delivered send (paper: the input sent). "sample": the sent
+    # u itself, exploration noise included; "mean": pi_L0's mean, the noisy sample applied on
+    # the send step only, so that one draw's noise is not paid again on every held step
+    held_input: str = "sample"
     power_init: float = 0.6  # initial mean unit power level (0.6: about +2 dBm)
     u_log_std: float = -0.5
     power_log_std: float = -3.0
@@ -141,6 +145,7 @@ class Decision:
 
     beta: jax.Array
     u_raw: jax.Array
+    u_hold: jax.Array  # (m,) what the ZOH keeps if this send is delivered (``held_input``)
     assign: jax.Array
     power_level: jax.Array
     logp_h0: jax.Array
@@ -375,6 +380,7 @@ class CSDACAgent:
         return Decision(
             beta=beta,
             u_raw=u_raw,
+            u_hold=mean_u if self.cfg.held_input == "mean" else u_raw,
             assign=assign,
             power_level=level,
             logp_h0=ppo.categorical_log_prob(behaviour0, beta),

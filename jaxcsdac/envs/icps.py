@@ -5,7 +5,8 @@ One control step k, in the cascade's order:
   2. the downlink gives each user its rate; the update is *delivered* when beta[k] = 1 and
      every URLLC user's rate carries the control packet (C6), or whenever beta[k] = 1 if
      ``drop_on_outage`` is false;
-  3. zero-order hold: the actuator applies u[k] if delivered, else keeps u_applied[k-1];
+  3. zero-order hold: the actuator applies u[k] if delivered, else keeps what it held (the
+     input last delivered, or the ``u_hold`` that came with it);
   4. the plant steps; the eMBB users move.
 
 The env is MuJoCo-Playground-shaped: ``reset(key, weights) -> ICPSState`` and
@@ -52,17 +53,20 @@ class Weights:
 @struct.dataclass
 class ICPSAction:
     """beta: int32 () in {0, 1}; u: (m,) in [-1, 1]; assign: int32 (J,) in [0, N] (N: none);
-    power: (J,) watts."""
+    power: (J,) watts; u_hold: (m,) what the actuator keeps after a delivered u (applied
+    from the next step until the next delivery), None: u itself (the paper's ZOH)."""
 
     beta: jax.Array
     u: jax.Array
     assign: jax.Array
     power: jax.Array
+    u_hold: jax.Array | None = None
 
 
 @struct.dataclass
 class ICPSObs:
-    """base: s^0 = (plant obs, beta[k-1], u_applied[k-1]), (base_size,).
+    """base: s^0 = (plant obs, beta[k-1], u_held), (base_size,); u_held is what the actuator
+    applies at beta = 0 (u_applied[k-1] under the paper's ZOH).
     first: s^1 without beta[k] = (s^N[k-1], onehot A[k-1], channel features), (first_size,).
     The first module appends beta[k] itself (``agents.csdac.cascade_first_obs``): it is the
     base module's decision of the same step, which the env cannot know when it emits the
@@ -288,6 +292,8 @@ class ICPSEnv:
         else:
             delivered = beta
         u_applied = jnp.where(delivered > 0, jnp.clip(action.u, -1.0, 1.0), state.u_held)
+        u_next = u_applied if action.u_hold is None else jnp.where(
+            delivered > 0, jnp.clip(action.u_hold, -1.0, 1.0), state.u_held)
         ps = self.plant.step(state.plant, u_applied)
 
         t = state.t + 1
@@ -296,11 +302,11 @@ class ICPSEnv:
         done = jnp.maximum(terminated, truncated)
         channel = ofdma.channel_step(state.channel, k_chan, params)
         assign = jnp.asarray(action.assign, jnp.int32)
-        obs = self._observe(ps.obs, beta, u_applied, link.qos, assign, channel)
+        obs = self._observe(ps.obs, beta, u_next, link.qos, assign, channel)
 
         nxt = state.replace(
             plant=ps.state, plant_obs=ps.obs, channel=channel, prev_beta=beta,
-            u_held=u_applied, prev_assign=assign, qos=link.qos, t=t, key=key, obs=obs,
+            u_held=u_next, prev_assign=assign, qos=link.qos, t=t, key=key, obs=obs,
         )
         if self.cfg.auto_reset:
             nxt = _auto_reset(self, done, k_reset, w, key, nxt)

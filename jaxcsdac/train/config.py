@@ -176,6 +176,7 @@ register_specs(AgentConfig, {
     "send_floor_start": Spec(ge=0.0, lt=1.0),
     "send_floor_decay": Spec(ge=0.0, le=1.0),
     "hold_floor": Spec(ge=0.0, lt=1.0),
+    "held_input": Spec(choices=("sample", "mean")),
 })
 
 

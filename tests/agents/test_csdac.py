@@ -133,6 +133,22 @@ def test_hold_floor_forces_holds_beside_the_send_floor():
     np.testing.assert_array_equal(np.asarray(greedy.beta), (p_send[:64] > 0.5).astype(int))
 
 
+def test_held_input_is_the_sample_or_pi_l0s_mean():
+    """held_input=sample: the ZOH keeps the sent u itself (the paper's); =mean: pi_L0's mean
+    for the beta drawn, while u_raw (what is sent and its log-prob) stays the noisy draw."""
+    sample = CSDACAgent(SIZES, AgentConfig(hidden=(16,)))
+    mean = CSDACAgent(SIZES, AgentConfig(hidden=(16,), held_input="mean"))
+    params = sample.init(jax.random.PRNGKey(0))
+    o0, o1, a = decisions(sample, params)
+    _, _, b = decisions(mean, params)
+    np.testing.assert_array_equal(np.asarray(a.u_hold), np.asarray(a.u_raw))
+    np.testing.assert_array_equal(np.asarray(b.u_raw), np.asarray(a.u_raw))
+    np.testing.assert_array_equal(np.asarray(b.logp_l0), np.asarray(a.logp_l0))
+    mu, _ = mean.nets.control_policy.apply(params["pi_l0"], mean._control_input(o0, b.beta))
+    np.testing.assert_allclose(np.asarray(b.u_hold), np.asarray(mu), rtol=1e-6)
+    assert float(np.abs(np.asarray(b.u_hold - b.u_raw)).max()) > 0.1  # noise not held
+
+
 def test_lambda_delay_holds_lambda_then_steps_it():
     """lambda_delay 0.3: before 30% of the run no PI step (lambda stays lambda_init); after
     it one step, integral + ki e and the proportional term on e_avg, by hand."""

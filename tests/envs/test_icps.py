@@ -43,6 +43,22 @@ def test_zero_order_hold(env, step):
     assert float(s.obs.base[-2]) == 0.0  # beta[k-1]
 
 
+def test_held_input_other_than_the_sent_one(env, step):
+    """u_hold: the send step applies u, the steps after it hold u_hold (and observe it); a
+    lost update keeps the older hold."""
+    s = env.reset(jax.random.PRNGKey(0), W)
+    s = step(s, action(env, 1, 0.7).replace(u_hold=jnp.array([0.2])))
+    np.testing.assert_allclose(s.info.u_applied, [0.7])
+    np.testing.assert_allclose(s.obs.base[-1], 0.2)  # what beta = 0 would apply next
+    s = step(s, action(env, 0, -0.9).replace(u_hold=jnp.array([-0.4])))
+    np.testing.assert_allclose(s.info.u_applied, [0.2])
+    np.testing.assert_allclose(s.obs.base[-1], 0.2)
+    s = step(s, action(env, 1, 0.9, urllc_power=1e-9).replace(u_hold=jnp.array([0.6])))
+    assert float(s.info.delivered) == 0.0
+    np.testing.assert_allclose(s.info.u_applied, [0.2])
+    np.testing.assert_allclose(s.obs.base[-1], 0.2)
+
+
 def test_packet_drop_on_outage(env, step):
     s = env.reset(jax.random.PRNGKey(0), W)
     s = step(s, action(env, 1, 0.5))

@@ -25,6 +25,7 @@ from jaxcsdac.train.run import resolve_config
      ({"send_floor_decay": 1.5}, "send_floor_decay"),
      ({"hold_floor": 1.0}, "hold_floor"),
      ({"env": "ant", "hold_floor": 0.3}, "hold_floor"),  # beside Ant's warm start of 0.99
+     ({"held_input": "noisy"}, "held_input"),
      ({"mu1_ramp_start": 0.5, "mu1_ramp_end": 0.3}, "mu1_ramp_end"),
      ({"lambda_signal": "violations"}, "lambda_signal"),
      ({"lambda_signal": "violation_rate", "lyapunov_form": "paper"}, "lambda_signal"),
