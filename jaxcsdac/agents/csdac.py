@@ -231,15 +231,29 @@ class CSDACAgent:
         """pi_H0's two logits; s^0 = (plant obs, beta[k-1], u_held), beta[k-1] zeroed
         unless ``trigger_prev_beta``, and with ``trigger_candidate`` the candidate input
         clip(pi_L0's mean at beta = 1) appended."""
+        return self._trigger_and_send_control(params, obs0)[0]
+
+    def _trigger_and_send_control(self, params: dict, obs0: jax.Array):
+        """pi_H0's logits and, with ``trigger_candidate``, pi_L0's (mean, log_std) at
+        beta = 1 that made the candidate (else None)."""
         x = obs0
         if not self.cfg.trigger_prev_beta:
             col = self.sizes.base_obs - self.sizes.control - 1
             x = x.at[..., col].set(0.0)
+        send = None
         if self.cfg.trigger_candidate:
-            mean_u, _ = self.nets.control_policy.apply(
+            send = self.nets.control_policy.apply(
                 params["pi_l0"], self._control_input(obs0, jnp.ones(obs0.shape[:-1])))
-            x = jnp.concatenate([x, jax.lax.stop_gradient(jnp.clip(mean_u, -1.0, 1.0))], -1)
-        return self.nets.base_policy.apply(params["pi_h0"], x)
+            x = jnp.concatenate([x, jax.lax.stop_gradient(jnp.clip(send[0], -1.0, 1.0))], -1)
+        return self.nets.base_policy.apply(params["pi_h0"], x), send
+
+    def _control_distribution(self, params: dict, obs0: jax.Array, beta, send=None):
+        """pi_L0's (mean, log_std) at (s^0, beta). ``send``: its value at beta = 1 where the
+        candidate already evaluated it, which then serves every beta: u counts only where
+        beta = 1 (at beta = 0 the ZOH holds and pi_L0's loss is masked out)."""
+        if send is not None:
+            return send
+        return self.nets.control_policy.apply(params["pi_l0"], self._control_input(obs0, beta))
 
     @property
     def floored(self) -> bool:
@@ -351,9 +365,8 @@ class CSDACAgent:
                deterministic: bool = False, floor=None) -> Decision:
         """``act`` without the critics (their fields 0): what acting needs. ``floor``: the
         send floor of collection (``send_floor_at``), ``send_floor`` when None."""
-        nets = self.nets
         kb, ku, ka, kp = jax.random.split(key, 4)
-        logits0 = self.trigger_logits(params, obs0)
+        logits0, send = self._trigger_and_send_control(params, obs0)
         behaviour0 = logits0
         if self.cfg.periodic:
             beta = jnp.int32(1)
@@ -362,8 +375,7 @@ class CSDACAgent:
         else:
             behaviour0 = self.behaviour_trigger_logits(logits0, floor)
             beta = jax.random.categorical(kb, behaviour0).astype(jnp.int32)
-        mean_u, log_std_u = nets.control_policy.apply(
-            params["pi_l0"], self._control_input(obs0, beta))
+        mean_u, log_std_u = self._control_distribution(params, obs0, beta, send)
         noise_u = jax.random.normal(ku, mean_u.shape)
         u_raw = mean_u if deterministic else mean_u + jnp.exp(log_std_u) * noise_u
 
@@ -435,15 +447,14 @@ class CSDACAgent:
         except lambda * Delta (paper form, reparam gradient), which reaches both base actors
         (Gamma_C is frozen inside it). With the cost critic, ``mb.adv0`` already holds the
         Lagrangian advantage."""
-        cfg, nets = self.cfg, self.nets
+        cfg = self.cfg
         # Base module: PPO for pi_H0 and pi_L0 on the shared advantage.
         adv0 = ppo.normalize(mb.adv0)
-        logits0 = self.trigger_logits(params, mb.obs0)
+        logits0, send = self._trigger_and_send_control(params, mb.obs0)
         logp_h0 = ppo.categorical_log_prob(logits0, mb.beta)
         loss_h0, clip_h0 = ppo.clipped_surrogate(logp_h0, mb.logp_h0, adv0, cfg.clip_eps)
         ent_h0 = ppo.categorical_entropy(logits0).mean()
-        mean_u, log_std_u = nets.control_policy.apply(
-            params["pi_l0"], self._control_input(mb.obs0, mb.beta))
+        mean_u, log_std_u = self._control_distribution(params, mb.obs0, mb.beta, send)
         logp_l0 = ppo.gaussian_log_prob(mb.u_raw, mean_u, log_std_u).sum(-1)
         send = mb.beta.astype(jnp.float32)  # pi_L0 acts only where beta = 1
         loss_l0, clip_l0 = ppo.clipped_surrogate(logp_l0, mb.logp_l0, adv0, cfg.clip_eps,

@@ -456,3 +456,33 @@ def test_the_trigger_sees_the_candidate_input_but_sends_no_gradient_into_it():
     assert any(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(grads["pi_h0"]))
     _, _, dec = decisions(agent, params)  # the cascade acts with it
     assert set(np.unique(dec.beta)) == {0, 1}
+
+
+def test_one_control_evaluation_with_the_candidate_changes_nothing_that_counts(monkeypatch):
+    """trigger_candidate evaluates pi_L0 once, at beta = 1, for the candidate and for u. Against
+    pi_L0 evaluated at each step's own beta: the same beta, the same u and log-prob where
+    beta = 1, and the same loss and gradients (pi_L0's loss is masked at beta = 0)."""
+    agent = CSDACAgent(SIZES, AgentConfig(hidden=(16, 16), trigger_candidate=True))
+    params = agent.init(jax.random.PRNGKey(0))
+    mb = make_batch(agent, params)
+    key = jax.random.PRNGKey(1)
+    o0, o1, once = decisions(agent, params)
+    loss = jax.value_and_grad(lambda p: agent.loss(p, jnp.float32(1.0), mb, key)[0])(params)
+
+    own_beta = CSDACAgent._control_distribution
+    monkeypatch.setattr(CSDACAgent, "_control_distribution",
+                        lambda self, p, obs0, beta, send=None: own_beta(self, p, obs0, beta))
+    _, _, twice = decisions(agent, params)
+    ref = jax.value_and_grad(lambda p: agent.loss(p, jnp.float32(1.0), mb, key)[0])(params)
+
+    np.testing.assert_array_equal(np.asarray(once.beta), np.asarray(twice.beta))
+    sent = np.asarray(once.beta) == 1
+    assert 0 < sent.sum() < sent.size
+    np.testing.assert_allclose(np.asarray(once.u_raw)[sent], np.asarray(twice.u_raw)[sent],
+                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(once.logp_l0)[sent],
+                               np.asarray(twice.logp_l0)[sent], rtol=1e-5)
+    assert not np.allclose(np.asarray(once.u_raw)[~sent], np.asarray(twice.u_raw)[~sent])
+    np.testing.assert_allclose(float(loss[0]), float(ref[0]), rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(loss[1]), jax.tree.leaves(ref[1]), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
