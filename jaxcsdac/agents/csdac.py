@@ -240,19 +240,18 @@ class CSDACAgent:
         if not self.cfg.trigger_prev_beta:
             col = self.sizes.base_obs - self.sizes.control - 1
             x = x.at[..., col].set(0.0)
-        send = None
+        at_send = None
         if self.cfg.trigger_candidate:
-            send = self.nets.control_policy.apply(
-                params["pi_l0"], self._control_input(obs0, jnp.ones(obs0.shape[:-1])))
-            x = jnp.concatenate([x, jax.lax.stop_gradient(jnp.clip(send[0], -1.0, 1.0))], -1)
-        return self.nets.base_policy.apply(params["pi_h0"], x), send
+            at_send = self._control_distribution(params, obs0, jnp.ones(obs0.shape[:-1]))
+            x = jnp.concatenate([x, jax.lax.stop_gradient(jnp.clip(at_send[0], -1.0, 1.0))], -1)
+        return self.nets.base_policy.apply(params["pi_h0"], x), at_send
 
-    def _control_distribution(self, params: dict, obs0: jax.Array, beta, send=None):
-        """pi_L0's (mean, log_std) at (s^0, beta). ``send``: its value at beta = 1 where the
+    def _control_distribution(self, params: dict, obs0: jax.Array, beta, at_send=None):
+        """pi_L0's (mean, log_std) at (s^0, beta). ``at_send``: its value at beta = 1 where the
         candidate already evaluated it, which then serves every beta: u counts only where
         beta = 1 (at beta = 0 the ZOH holds and pi_L0's loss is masked out)."""
-        if send is not None:
-            return send
+        if at_send is not None:
+            return at_send
         return self.nets.control_policy.apply(params["pi_l0"], self._control_input(obs0, beta))
 
     @property
@@ -366,7 +365,7 @@ class CSDACAgent:
         """``act`` without the critics (their fields 0): what acting needs. ``floor``: the
         send floor of collection (``send_floor_at``), ``send_floor`` when None."""
         kb, ku, ka, kp = jax.random.split(key, 4)
-        logits0, send = self._trigger_and_send_control(params, obs0)
+        logits0, at_send = self._trigger_and_send_control(params, obs0)
         behaviour0 = logits0
         if self.cfg.periodic:
             beta = jnp.int32(1)
@@ -375,7 +374,7 @@ class CSDACAgent:
         else:
             behaviour0 = self.behaviour_trigger_logits(logits0, floor)
             beta = jax.random.categorical(kb, behaviour0).astype(jnp.int32)
-        mean_u, log_std_u = self._control_distribution(params, obs0, beta, send)
+        mean_u, log_std_u = self._control_distribution(params, obs0, beta, at_send)
         noise_u = jax.random.normal(ku, mean_u.shape)
         u_raw = mean_u if deterministic else mean_u + jnp.exp(log_std_u) * noise_u
 
@@ -428,10 +427,10 @@ class CSDACAgent:
         """Gamma(s) = E_{beta ~ pi_H0, u ~ pi_L0} Gamma_C(s, beta, u): beta = 0 keeps the held
         input; beta = 1 sends a reparameterized u. Differentiable in both actors."""
         nets = self.nets
-        probs = jax.nn.softmax(self.trigger_logits(params, obs0))
+        logits0, at_send = self._trigger_and_send_control(params, obs0)
+        probs = jax.nn.softmax(logits0)
         ones = jnp.ones(obs0.shape[:-1], jnp.int32)
-        mean_u, log_std_u = nets.control_policy.apply(
-            params["pi_l0"], self._control_input(obs0, ones))
+        mean_u, log_std_u = self._control_distribution(params, obs0, ones, at_send)
         u_new = mean_u + jnp.exp(log_std_u) * jax.random.normal(key, mean_u.shape)
         u_new = jnp.clip(u_new, -1.0, 1.0)
         g_hold = nets.lyapunov_critic.apply(gamma_params, obs0, 0 * ones, u_held)
@@ -450,11 +449,11 @@ class CSDACAgent:
         cfg = self.cfg
         # Base module: PPO for pi_H0 and pi_L0 on the shared advantage.
         adv0 = ppo.normalize(mb.adv0)
-        logits0, send = self._trigger_and_send_control(params, mb.obs0)
+        logits0, at_send = self._trigger_and_send_control(params, mb.obs0)
         logp_h0 = ppo.categorical_log_prob(logits0, mb.beta)
         loss_h0, clip_h0 = ppo.clipped_surrogate(logp_h0, mb.logp_h0, adv0, cfg.clip_eps)
         ent_h0 = ppo.categorical_entropy(logits0).mean()
-        mean_u, log_std_u = self._control_distribution(params, mb.obs0, mb.beta, send)
+        mean_u, log_std_u = self._control_distribution(params, mb.obs0, mb.beta, at_send)
         logp_l0 = ppo.gaussian_log_prob(mb.u_raw, mean_u, log_std_u).sum(-1)
         send = mb.beta.astype(jnp.float32)  # pi_L0 acts only where beta = 1
         loss_l0, clip_l0 = ppo.clipped_surrogate(logp_l0, mb.logp_l0, adv0, cfg.clip_eps,

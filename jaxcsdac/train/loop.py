@@ -99,7 +99,8 @@ class Trainer:
     def to_env_action(self, dec) -> ICPSAction:
         return ICPSAction(beta=dec.beta, u=jnp.clip(dec.u_raw, -1.0, 1.0), assign=dec.assign,
                           power=power_from_unit(dec.power_level, self.env.params),
-                          u_hold=jnp.clip(dec.u_hold, -1.0, 1.0))
+                          u_hold=(None if self.agent.cfg.held_input == "sample"
+                                  else jnp.clip(dec.u_hold, -1.0, 1.0)))
 
     # --- init ---
     def init(self, key: jax.Array, hparams: Weights | None = None) -> TrainState:

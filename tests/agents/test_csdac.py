@@ -471,7 +471,7 @@ def test_one_control_evaluation_with_the_candidate_changes_nothing_that_counts(m
 
     own_beta = CSDACAgent._control_distribution
     monkeypatch.setattr(CSDACAgent, "_control_distribution",
-                        lambda self, p, obs0, beta, send=None: own_beta(self, p, obs0, beta))
+                        lambda self, p, obs0, beta, at_send=None: own_beta(self, p, obs0, beta))
     _, _, twice = decisions(agent, params)
     ref = jax.value_and_grad(lambda p: agent.loss(p, jnp.float32(1.0), mb, key)[0])(params)
 
