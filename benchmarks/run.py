@@ -11,6 +11,8 @@ Keys (Hydra-style ``key=value``, lists as ``[a,b]``):
                         (``--xla_force_host_platform_device_count``)
   physics=[mjx,native]  Ant physics engines (``env_config.physics``)
   brax=true             run Brax's PPO reference
+  brax_epochs=7         Brax's epochs (3 training steps each; the median of all but the
+                        first two, compile and re-trace, is its figure)
   out=benchmarks/results
   readme=null           a docs page: also write its ``throughput`` block
   reuse=[]              device counts whose worker JSON already in OUT is reused, not rerun
@@ -62,7 +64,8 @@ def options(argv: list[str]) -> dict:
 
     opts = dict(DEFAULTS)
     given = parse_overrides(argv)
-    unknown = sorted(set(given) - set(DEFAULTS) - {"rounds", "min_s", "brax_steps", "threads"})
+    unknown = sorted(set(given) - set(DEFAULTS) - {"rounds", "min_s", "brax_steps", "brax_epochs",
+                                                "threads"})
     if unknown:
         raise SystemExit(f"error: unknown benchmark key {unknown[0]!r}; "
                          f"known: {', '.join(sorted(DEFAULTS))}")
@@ -99,7 +102,7 @@ def run_workers(opts: dict) -> list[dict]:
     """One worker process per device count; returns their results."""
     results = []
     keys = ("quick", "envs", "physics", "brax", "brax_batches", "ant_train_batches", "rounds",
-            "min_s", "brax_steps", "threads")
+            "min_s", "brax_steps", "brax_epochs", "threads")
     for n in opts["devices"]:
         batches = opts["batches"] if n == 1 else opts["multi_batches"]
         os.makedirs(opts["out"], exist_ok=True)
@@ -287,7 +290,8 @@ def markdown(report: dict) -> str:
         if "error" in r:
             note = f"failed: {r['error']}"
         elif r["kind"] == "brax_ppo":
-            note = (f"Brax's training/sps; compile ~{r['compile_s_estimate']:.0f} s; "
+            note = (f"Brax's training/sps, median of {r.get('measured_epochs', 1)} "
+                    f"compile-free epochs; compile ~{r['compile_s_estimate']:.0f} s; "
                     f"{r['networks']}")
         elif r["kind"] == "raw_mjx_step":
             note = f"jit(scan(vmap(mjx.step))); compile {r['compile_s']:.1f} s"

@@ -276,19 +276,22 @@ def native_rollout(batch: int, steps: int, threads: int, min_s: float) -> dict |
             "calls": len(times), "steps_per_call": batch * steps, "median_call_s": med}
 
 
-def brax_ppo(batch: int, epochs_steps: int, quick: bool) -> dict:
+def brax_ppo(batch: int, epochs_steps: int, epochs: int) -> dict:
     """Brax's own PPO trainer on Brax's MJX Ant, same batch and unroll length as CSDAC.
 
     One training step collects one unroll of ``CONTROL_UNROLL`` steps from ``batch`` envs
     (batch_size * num_minibatches = num_envs) and makes 4 epochs x 4 minibatches, as CSDAC's
-    iteration does. Three epochs of ``epochs_steps`` training steps each: the first includes
-    the compile and the second a re-trace (Brax's pmapped epoch is traced again on its
-    second call), so the third's ``training/sps`` (Brax's own measure) is reported.
+    iteration does. ``epochs`` epochs of ``epochs_steps`` training steps each: the first
+    includes the compile and the second a re-trace (Brax's pmapped epoch is traced again on
+    its second call), so the median of the later epochs' ``training/sps`` (Brax's own
+    measure) is reported: one short epoch alone is one sample of a machine whose rates move.
     """
     import jax
     from brax import envs
     from brax.training.agents.ppo import train as ppo
 
+    if epochs < 3:
+        raise ValueError(f"brax_epochs must be >= 3 (compile, re-trace, measured); got {epochs}")
     env = envs.get_environment("ant", backend="mjx")
     minibatches = 4
     per_step = batch * CONTROL_UNROLL
@@ -301,17 +304,19 @@ def brax_ppo(batch: int, epochs_steps: int, quick: bool) -> dict:
             walltimes.append(float(metrics["training/walltime"]))
 
     t0 = time.perf_counter()
-    ppo.train(environment=env, num_timesteps=3 * epochs_steps * per_step, num_evals=4,
-              run_evals=False, num_envs=batch, episode_length=300,
+    ppo.train(environment=env, num_timesteps=epochs * epochs_steps * per_step,
+              num_evals=epochs + 1, run_evals=False, num_envs=batch, episode_length=300,
               unroll_length=CONTROL_UNROLL, batch_size=batch // minibatches,
               num_minibatches=minibatches, num_updates_per_batch=4,
               normalize_observations=True, seed=0, progress_fn=progress)
     total = time.perf_counter() - t0
-    epochs = [b - a for a, b in zip([0.0, *walltimes[:-1]], walltimes, strict=True)]
-    return {"env_steps_per_s": sps[-1], "training_steps_per_epoch": epochs_steps,
-            "epoch_s": epochs[-1], "epochs_s": epochs, "epochs_sps": sps,
-            "compile_s_estimate": epochs[0] - epochs[-1], "total_s": total,
-            "devices": jax.device_count(),
+    per_epoch = [b - a for a, b in zip([0.0, *walltimes[:-1]], walltimes, strict=True)]
+    measured, measured_s = sps[2:], per_epoch[2:]
+    return {"env_steps_per_s": statistics.median(measured), "training_steps_per_epoch":
+            epochs_steps, "measured_epochs": len(measured),
+            "epoch_s": statistics.median(measured_s), "epochs_s": per_epoch, "epochs_sps": sps,
+            "compile_s_estimate": per_epoch[0] - statistics.median(measured_s),
+            "total_s": total, "devices": jax.device_count(),
             "networks": "Brax defaults (policy 4x32, value 5x256)"}
 
 
@@ -384,7 +389,8 @@ def run_worker(opts: dict) -> dict:
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    r = brax_ppo(batch, 1 if quick else int(opts.get("brax_steps", 3)), quick)
+                    r = brax_ppo(batch, 1 if quick else int(opts.get("brax_steps", 3)),
+                                 3 if quick else int(opts.get("brax_epochs", 7)))
                 results["references"].append({"kind": "brax_ppo", "env": "ant", "batch": batch,
                                               **r})
             except Exception as e:  # noqa: BLE001 - a missing/broken Brax must not sink the run

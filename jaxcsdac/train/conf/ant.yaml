@@ -11,14 +11,16 @@ log_every: 10
 # sends with probability at least 0.99, falling to 0 over 60% of the run, so that pi_L0
 # learns a gait before pi_H0 may hold (the passive trap); the update price mu1 = 2 refunded
 # until 30% of the run and ramped in by 60% (paid from the start, the forced sends teach the
-# ant to fall); pi_H0 sees the candidate input; lambda on the share of samples over the
-# speed limit (1% allowed), held at lambda_init over the first 20% (the untrained ant's
-# falls are violations too)
+# ant to fall); pi_H0 sees the candidate input; the ZOH holds pi_L0's mean, not its noisy
+# sample (a held sample repeats its exploration noise); lambda on the share of samples over
+# the speed limit (1% allowed), held at lambda_init until 70% of the run, after the trigger
+# is released (priced before the release, the constrained gait loses to never sending)
 send_floor_start: 0.99
 send_floor_decay: 0.6
-mu1: 2.0
+mu1: 1.0
 mu1_ramp_start: 0.3
 mu1_ramp_end: 0.6
 trigger_candidate: true
+held_input: mean
 lambda_signal: violation_rate
-lambda_delay: 0.2
+lambda_delay: 0.7
