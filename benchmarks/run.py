@@ -70,6 +70,10 @@ def options(argv: list[str]) -> dict:
         raise SystemExit(f"error: unknown benchmark key {unknown[0]!r}; "
                          f"known: {', '.join(sorted(DEFAULTS))}")
     opts.update(given)
+    if "brax_epochs" in opts and (not isinstance(opts["brax_epochs"], int)
+                                  or opts["brax_epochs"] < 3):
+        raise SystemExit(f"error: brax_epochs must be an integer >= 3 (compile, re-trace, "
+                         f"then the measured epochs); got {opts['brax_epochs']!r}")
     for k in ("envs", "batches", "multi_batches", "brax_batches", "ant_train_batches",
               "devices", "physics", "reuse"):
         opts[k] = _as_list(opts[k])

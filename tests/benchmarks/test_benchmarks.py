@@ -71,3 +71,19 @@ def test_quick_ant_suite_two_devices(tmp_path):
     goals = {g["goal"] for g in report["goals"]}
     assert {"csdac_train_vs_brax_ppo", "csdac_native_train_vs_brax_ppo", "fused_env_vs_raw_mjx",
             "train_vs_rollout", "ant_train_compile_s"} <= goals
+
+
+@pytest.mark.parametrize("value", ["2", "1.5", "abc"])
+def test_a_bad_brax_epochs_is_refused_before_any_worker(value):
+    """Brax's figure is the median of the epochs after the compile and the re-trace, so fewer
+    than 3 leaves nothing to measure: one readable line, before anything is compiled."""
+    from benchmarks.run import options
+
+    with pytest.raises(SystemExit, match="brax_epochs must be an integer >= 3"):
+        options([f"brax_epochs={value}"])
+
+
+def test_brax_epochs_is_accepted_and_kept():
+    from benchmarks.run import options
+
+    assert options(["brax_epochs=5"])["brax_epochs"] == 5
