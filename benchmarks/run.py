@@ -46,6 +46,8 @@ DEFAULTS: dict[str, Any] = {
     "physics": ["mjx", "native"], "brax": True, "out": "benchmarks/results", "readme": None,
     "reuse": [],
 }
+# worker-only tuning keys: accepted on the command line and passed through, no default here
+TUNING_KEYS = ("rounds", "min_s", "brax_steps", "brax_epochs", "threads")
 GOALS = (
     ("csdac_train_vs_brax_ppo", ">= 1", 1.0),
     ("csdac_native_train_vs_brax_ppo", ">= 2", 2.0),
@@ -64,16 +66,17 @@ def options(argv: list[str]) -> dict:
 
     opts = dict(DEFAULTS)
     given = parse_overrides(argv)
-    unknown = sorted(set(given) - set(DEFAULTS) - {"rounds", "min_s", "brax_steps", "brax_epochs",
-                                                "threads"})
+    unknown = sorted(set(given) - set(DEFAULTS) - set(TUNING_KEYS))
     if unknown:
         raise SystemExit(f"error: unknown benchmark key {unknown[0]!r}; "
                          f"known: {', '.join(sorted(DEFAULTS))}")
     opts.update(given)
-    if "brax_epochs" in opts and (not isinstance(opts["brax_epochs"], int)
-                                  or opts["brax_epochs"] < 3):
-        raise SystemExit(f"error: brax_epochs must be an integer >= 3 (compile, re-trace, "
-                         f"then the measured epochs); got {opts['brax_epochs']!r}")
+    if "brax_epochs" in opts:
+        from benchmarks.worker import check_brax_epochs
+        try:
+            check_brax_epochs(opts["brax_epochs"])
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
     for k in ("envs", "batches", "multi_batches", "brax_batches", "ant_train_batches",
               "devices", "physics", "reuse"):
         opts[k] = _as_list(opts[k])
@@ -105,8 +108,8 @@ def machine() -> dict:
 def run_workers(opts: dict) -> list[dict]:
     """One worker process per device count; returns their results."""
     results = []
-    keys = ("quick", "envs", "physics", "brax", "brax_batches", "ant_train_batches", "rounds",
-            "min_s", "brax_steps", "brax_epochs", "threads")
+    keys = ("quick", "envs", "physics", "brax", "brax_batches", "ant_train_batches",
+            *TUNING_KEYS)
     for n in opts["devices"]:
         batches = opts["batches"] if n == 1 else opts["multi_batches"]
         os.makedirs(opts["out"], exist_ok=True)

@@ -276,6 +276,17 @@ def native_rollout(batch: int, steps: int, threads: int, min_s: float) -> dict |
             "calls": len(times), "steps_per_call": batch * steps, "median_call_s": med}
 
 
+BRAX_WARMUP_EPOCHS = 2  # Brax's first epoch compiles, its second re-traces (pmap)
+
+
+def check_brax_epochs(epochs) -> int:
+    """``brax_epochs`` as given, or a ValueError naming it: at least one measured epoch."""
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs <= BRAX_WARMUP_EPOCHS:
+        raise ValueError(f"brax_epochs must be an integer >= {BRAX_WARMUP_EPOCHS + 1} "
+                         f"(compile, re-trace, then the measured epochs); got {epochs!r}")
+    return epochs
+
+
 def brax_ppo(batch: int, epochs_steps: int, epochs: int) -> dict:
     """Brax's own PPO trainer on Brax's MJX Ant, same batch and unroll length as CSDAC.
 
@@ -290,8 +301,7 @@ def brax_ppo(batch: int, epochs_steps: int, epochs: int) -> dict:
     from brax import envs
     from brax.training.agents.ppo import train as ppo
 
-    if epochs < 3:
-        raise ValueError(f"brax_epochs must be >= 3 (compile, re-trace, measured); got {epochs}")
+    check_brax_epochs(epochs)
     env = envs.get_environment("ant", backend="mjx")
     minibatches = 4
     per_step = batch * CONTROL_UNROLL
@@ -311,7 +321,7 @@ def brax_ppo(batch: int, epochs_steps: int, epochs: int) -> dict:
               normalize_observations=True, seed=0, progress_fn=progress)
     total = time.perf_counter() - t0
     per_epoch = [b - a for a, b in zip([0.0, *walltimes[:-1]], walltimes, strict=True)]
-    measured, measured_s = sps[2:], per_epoch[2:]
+    measured, measured_s = sps[BRAX_WARMUP_EPOCHS:], per_epoch[BRAX_WARMUP_EPOCHS:]
     return {"env_steps_per_s": statistics.median(measured), "training_steps_per_epoch":
             epochs_steps, "measured_epochs": len(measured),
             "epoch_s": statistics.median(measured_s), "epochs_s": per_epoch, "epochs_sps": sps,
