@@ -7,15 +7,17 @@ update_epochs: 4
 num_minibatches: 4
 learning_rate: 0.0003
 log_every: 10
-# The walking recipe (docs/ant.md), chosen on seed 302: a warm start in which the trigger
-# sends with probability at least 0.99, falling to 0 over 60% of the run, so that pi_L0
-# learns a gait before pi_H0 may hold (the passive trap); the update price mu1 = 1 (at 2
-# standing beats the gait under the priced reward) refunded until 30% of the run and
-# ramped in by 60% (paid from the start, the forced sends teach the
-# ant to fall); pi_H0 sees the candidate input; the ZOH holds pi_L0's mean, not its noisy
-# sample (a held sample repeats its exploration noise); lambda on the share of samples over
-# the speed limit (1% allowed), held at lambda_init until 70% of the run, after the trigger
-# is released (priced before the release, the constrained gait loses to never sending)
+# The walking recipe (docs/ant.md; warm start and price ramp chosen on seed 302, the held
+# mean, late lambda and mu1 = 1 added after, then tested on fresh seeds 27-32): a warm
+# start in which the trigger sends with probability at least 0.99, falling to 0 over 60%
+# of the run, so that pi_L0 learns a gait before pi_H0 may hold (the passive trap); the
+# update price mu1 = 1 (at 2 standing beats the gait under the priced reward) refunded
+# until 30% of the run and ramped in by 60% (paid from the start, the forced sends teach
+# the ant to fall); pi_H0 sees the candidate input; the ZOH holds pi_L0's mean, not its
+# noisy sample (a held sample repeats its exploration noise); lambda on the share of
+# samples over the speed limit (1% allowed), held at lambda_init until 70% of the run,
+# after the trigger is released (priced before the release, the constrained gait loses to
+# never sending)
 send_floor_start: 0.99
 send_floor_decay: 0.6
 mu1: 1.0
