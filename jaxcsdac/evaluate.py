@@ -11,8 +11,10 @@ CLI: ``python -m jaxcsdac.evaluate run_dir=DIR [episodes=50] [recovery_episodes=
 env's constraint (``speed_limit`` for Ant, ``constraint_x`` for cart-pole) and ``out_dir``,
 the same policy is tested under another bound into a new run folder: the ablation lambda = 0
 trains the same policy at any bound (lambda is 0 and the bound enters only C), so one run
-serves every limit. A grid folder's points are tested that way as a grid folder of their
-own (``grid_points.jsonl``, read by ``report table``).
+serves every limit. ``out_dir`` alone writes a new test of the same policy there (with
+``deterministic=false``: the sampled policy, as training acts, beside the run's own test of
+its mode), for any run. A grid folder's points are tested that way as a grid folder of
+their own (``grid_points.jsonl``, read by ``report table``).
 """
 
 from __future__ import annotations
@@ -390,12 +392,14 @@ def evaluate_run(trainer: Trainer, ts: TrainState, run_dir: str | None, episodes
     return summary
 
 
-def evaluation_program(trainer: Trainer, mesh: Mesh, episodes: int) -> Callable:
+def evaluation_program(trainer: Trainer, mesh: Mesh, episodes: int,
+                       deterministic: bool = True) -> Callable:
     """(stacked TrainState, Weights) -> per-episode metrics {name: (G, E)}, with under
-    "recovery" the displaced episodes' of the UUB recovery test; sharded as the training."""
+    "recovery" the displaced episodes' of the UUB recovery test; sharded as the training.
+    ``deterministic=False``: the sampled policy, as training acts."""
 
     def one(ts, weights):
-        policy = agent_policy(trainer, ts, deterministic=True)
+        policy = agent_policy(trainer, ts, deterministic=deterministic)
         per, _ = episode_rollouts(trainer.env, policy, jax.random.PRNGKey(EVAL_SEED),
                                   episodes, weights)
         per["recovery"] = recovery_rollouts(
@@ -436,32 +440,39 @@ def point_row(point: GridPoint, index: int, per: dict, rows: list[dict],
 CONSTRAINT_BOUND = {"ant": "speed_limit", "cartpole": "constraint_x"}
 
 
-def rebound_config(run_dir: str, key: str, bound: float, out_dir: str) -> TrainConfig:
-    """A trained run's config with the constraint bound ``key`` set to ``bound`` and its
-    run_dir ``out_dir``, where the test under that bound is written. Only the unconstrained
-    ablation (``lyapunov=false``) trains the same policy whatever the bound, so only its
-    runs are accepted."""
+def retest_config(run_dir: str, out_dir: str, bound: tuple[str, float] | None = None
+                  ) -> TrainConfig:
+    """A trained run's config with its run_dir ``out_dir``, where a new test of its policy
+    is written, and with ``bound`` = (key, value) the constraint bound set to that value.
+    Only the unconstrained ablation (``lyapunov=false``) trains the same policy whatever
+    the bound, so only its runs are accepted for another bound."""
     cfg = load_config(run_dir)
-    if key != CONSTRAINT_BOUND[cfg.env]:
-        raise ConfigError(f"{key}: not the bound of env={cfg.env} ({CONSTRAINT_BOUND[cfg.env]})")
-    if cfg.agent.lyapunov:
-        raise ConfigError(f"{key}: {run_dir} trained with lambda (lyapunov=true), whose "
-                          f"policy depends on the bound; train it at {key}={bound} instead")
+    changed = {}
+    if bound is not None:
+        key, value = bound
+        if key != CONSTRAINT_BOUND[cfg.env]:
+            raise ConfigError(f"{key}: not the bound of env={cfg.env} "
+                              f"({CONSTRAINT_BOUND[cfg.env]})")
+        if cfg.agent.lyapunov:
+            raise ConfigError(f"{key}: {run_dir} trained with lambda (lyapunov=true), whose "
+                              f"policy depends on the bound; train it at {key}={value} "
+                              "instead")
+        changed[key] = value
     if os.path.abspath(out_dir) == os.path.abspath(run_dir):
         raise ConfigError("out_dir: must differ from run_dir (its eval.json is kept)")
     folder = RunFolder(out_dir)
     if os.path.exists(folder.eval) or os.path.exists(folder.grid_points):
         raise ConfigError(f"out_dir: {out_dir!r} already holds a test; choose another")
-    return TrainConfig.from_flat({**cfg.to_flat(), key: bound, "run_dir": out_dir,
+    return TrainConfig.from_flat({**cfg.to_flat(), **changed, "run_dir": out_dir,
                                   "resume": False})
 
 
-def rebound_run(run_dir: str, key: str, bound: float, out_dir: str
-                ) -> tuple[Trainer, TrainState, int]:
-    """A trained run's policy in its env with another constraint bound (``rebound_config``),
+def retest_run(run_dir: str, out_dir: str, bound: tuple[str, float] | None = None
+               ) -> tuple[Trainer, TrainState, int]:
+    """A trained run's policy in its env (with another constraint bound: ``retest_config``),
     and a new run folder ``out_dir`` for its test (that config, the training metrics
     copied)."""
-    new = rebound_config(run_dir, key, bound, out_dir)
+    new = retest_config(run_dir, out_dir, bound)
     _, ts, step = load_run(run_dir)
     folder = RunFolder(out_dir)
     os.makedirs(out_dir, exist_ok=True)
@@ -470,13 +481,15 @@ def rebound_run(run_dir: str, key: str, bound: float, out_dir: str
     return make_train(new), ts, step
 
 
-def rebound_grid(run_dir: str, key: str, bound: float, out_dir: str,
-                 episodes: int) -> list[dict]:
-    """Every point of a trained grid folder tested under another constraint bound
-    (``rebound_config``), as a grid folder ``out_dir``: its config, grid.yaml, timing.json
-    and the batches' training logs copied, and ``grid_points.jsonl`` (``point_row``) from
-    the test episodes and the recovery test of the new bound. Returns those rows."""
-    new = rebound_config(run_dir, key, bound, out_dir)
+def retest_grid(run_dir: str, out_dir: str, episodes: int,
+                bound: tuple[str, float] | None = None, deterministic: bool = True
+                ) -> list[dict]:
+    """Every point of a trained grid folder tested again (under another constraint bound:
+    ``retest_config``; ``deterministic=False``: the sampled policy), as a grid folder
+    ``out_dir``: its config, grid.yaml, timing.json and the batches' training logs copied,
+    and ``grid_points.jsonl`` (``point_row``) from the new test episodes and recovery test.
+    Returns those rows."""
+    new = retest_config(run_dir, out_dir, bound)
     src, folder = RunFolder(run_dir), RunFolder(out_dir)
     batch = trained_batch_size(run_dir)
     if batch is None or not os.path.exists(src.grid_points):
@@ -486,7 +499,7 @@ def rebound_grid(run_dir: str, key: str, bound: float, out_dir: str,
     trained = {r["point"] for r in src.read_point_rows()}
     trainer = make_train(new)
     mesh = grid_mesh(1)
-    evaluate = evaluation_program(trainer, mesh, episodes)
+    evaluate = evaluation_program(trainer, mesh, episodes, deterministic)
     os.makedirs(out_dir, exist_ok=True)
     folder.save_config(new)
     for name in (src.grid_config, src.timing):
@@ -531,25 +544,30 @@ def main(argv: list[str]) -> int:
     check_positive_int("seed", seed, minimum=0)
     bounds = [k for k in set(CONSTRAINT_BOUND.values()) if k in args]
     run_dir = out_dir = str(args["run_dir"])
-    if bounds or "out_dir" in args:
-        if not bounds or "out_dir" not in args:
-            raise ConfigError("out_dir: a test under another bound needs both the bound "
-                              f"({' or '.join(sorted(set(CONSTRAINT_BOUND.values())))}) and "
-                              "out_dir, the folder it is written to")
+    if bounds and "out_dir" not in args:
+        raise ConfigError("out_dir: a test under another bound needs both the bound "
+                          f"({' or '.join(sorted(set(CONSTRAINT_BOUND.values())))}) and "
+                          "out_dir, the folder it is written to")
+    if "out_dir" in args:
         if len(bounds) > 1:
             raise ConfigError(f"{bounds[1]}: one bound at a time, got {', '.join(bounds)}")
-        bound = args[bounds[0]]
-        check_type(bounds[0], bound, (int, float))
+        bound = None
+        if bounds:
+            bound = (bounds[0], args[bounds[0]])
+            check_type(*bound, (int, float))
+            bound = (bound[0], float(bound[1]))
         out_dir = str(args["out_dir"])
         if os.path.exists(RunFolder(run_dir).grid_config):
-            rows = rebound_grid(run_dir, bounds[0], float(bound), out_dir, episodes)
-            print(f"{out_dir}: {len(rows)} grid points tested at {bounds[0]}={bound}, "
+            rows = retest_grid(run_dir, out_dir, episodes, bound, deterministic)
+            under = f" at {bound[0]}={bound[1]:g}" if bound else ""
+            how = "" if deterministic else " (sampled policy)"
+            print(f"{out_dir}: {len(rows)} grid points tested{under}{how}, "
                   f"{episodes} episodes each")
             for r in rows:
                 print(f"  point {r['point']} (seed {r['seed']}): {r['violations']:.1f} "
                       f"violating steps per episode, {r['failed_episodes']} failed episodes")
             return 0
-        trainer, ts, step = rebound_run(run_dir, bounds[0], float(bound), out_dir)
+        trainer, ts, step = retest_run(run_dir, out_dir, bound)
     else:
         trainer, ts, step = load_run(run_dir)
     summary = evaluate_run(trainer, ts, out_dir, episodes,

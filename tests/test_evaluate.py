@@ -256,8 +256,8 @@ def test_a_test_at_another_bound_refuses_a_run_trained_with_lambda(tmp_path, cap
     from support import TINY
 
     from jaxcsdac.cli import run_cli
-    from jaxcsdac.evaluate import main
-    from jaxcsdac.train.run import resolve_config
+    from jaxcsdac.evaluate import main, retest_config
+    from jaxcsdac.train.run import load_config, resolve_config
     from jaxcsdac.train.run_folder import RunFolder
 
     folders = {}
@@ -277,6 +277,11 @@ def test_a_test_at_another_bound_refuses_a_run_trained_with_lambda(tmp_path, cap
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and key in err[0], err
     assert not (tmp_path / "o").exists()
+    # out_dir alone (a new test of the same policy, e.g. the sampled one) takes any run
+    new = retest_config(str(lam), str(tmp_path / "o"))
+    assert new.run_dir == str(tmp_path / "o") and new.agent.lyapunov
+    assert {k: v for k, v in new.to_flat().items() if k != "run_dir"} == {
+        k: v for k, v in load_config(str(lam)).to_flat().items() if k != "run_dir"}
 
 
 @pytest.mark.slow
@@ -288,10 +293,10 @@ def test_a_lambda_zero_grid_is_tested_at_another_bound_point_by_point(tmp_path):
     violate at least as often."""
     from support import TINY
 
-    from jaxcsdac.evaluate import main
+    from jaxcsdac.evaluate import evaluate_run, main
     from jaxcsdac.report import run_row
     from jaxcsdac.sweep import grid_run
-    from jaxcsdac.train.grid import GridConfig
+    from jaxcsdac.train.grid import GridConfig, load_grid_point
     from jaxcsdac.train.run import load_config, resolve_config
     from jaxcsdac.train.run_folder import RunFolder
 
@@ -317,3 +322,17 @@ def test_a_lambda_zero_grid_is_tested_at_another_bound_point_by_point(tmp_path):
     tight, same = run_row(str(tmp_path / "tight")), run_row(str(tmp_path / "same"))
     assert tight["violations"][0] >= same["violations"][0]
     assert tight["violations"][0] > 0  # 5 cm: a cart that never leaves it is not this test
+
+    # out_dir alone, deterministic=false: the sampled policy of every point, as the
+    # single-run test of that point's state with the same flag computes it
+    sampled = tmp_path / "sampled"
+    assert main([f"run_dir={src}", "deterministic=false", f"out_dir={sampled}",
+                 f"episodes={cfg.eval_episodes}"]) == 0
+    rows = RunFolder(str(sampled)).read_point_rows()
+    for i, (new, old) in enumerate(zip(rows, own, strict=True)):
+        assert new["control_return"] != old["control_return"]  # the input noise is in it
+        trainer, ts, _ = load_grid_point(src, i)
+        alone = evaluate_run(trainer, ts, None, cfg.eval_episodes, deterministic=False,
+                             recovery_episodes=0)["mean"]
+        for k in ("episode_length", "updates", "violations", "control_return"):
+            assert new[k] == pytest.approx(alone[k], rel=1e-4, abs=1e-6), k
