@@ -558,6 +558,12 @@ def main(argv: list[str]) -> int:
             bound = (bound[0], float(bound[1]))
         out_dir = str(args["out_dir"])
         if os.path.exists(RunFolder(run_dir).grid_config):
+            # a grid's points are tested as its training tested them (evaluation_program)
+            for key in ("seed", "recovery_episodes"):
+                if key in args:
+                    raise ConfigError(f"{key}: a grid folder's points are tested with the "
+                                      "training's test key and as many recovery episodes "
+                                      "as test episodes; drop it")
             rows = retest_grid(run_dir, out_dir, episodes, bound, deterministic)
             under = f" at {bound[0]}={bound[1]:g}" if bound else ""
             how = "" if deterministic else " (sampled policy)"

@@ -2,6 +2,7 @@
 UUB recovery test's recovery steps, block, pooling and CLI key."""
 
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -276,6 +277,14 @@ def test_a_test_at_another_bound_refuses_a_run_trained_with_lambda(tmp_path, cap
         assert run_cli(main, args) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and key in err[0], err
+    # a grid's retest runs its training's protocol: a test key or recovery count is refused
+    grid = RunFolder(str(free)).grid_config
+    open(grid, "w").write("seeds: 2\n")
+    for extra in ("seed=5", "recovery_episodes=0"):
+        assert run_cli(main, [f"run_dir={free}", extra, f"out_dir={tmp_path / 'o'}"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and extra.split("=")[0] in err[0], err
+    os.remove(grid)
     assert not (tmp_path / "o").exists()
     # out_dir alone (a new test of the same policy, e.g. the sampled one) takes any run
     new = retest_config(str(lam), str(tmp_path / "o"))
