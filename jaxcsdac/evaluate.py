@@ -553,9 +553,8 @@ def main(argv: list[str]) -> int:
             raise ConfigError(f"{bounds[1]}: one bound at a time, got {', '.join(bounds)}")
         bound = None
         if bounds:
-            bound = (bounds[0], args[bounds[0]])
-            check_type(*bound, (int, float))
-            bound = (bound[0], float(bound[1]))
+            check_type(bounds[0], args[bounds[0]], (int, float))
+            bound = (bounds[0], float(args[bounds[0]]))
         out_dir = str(args["out_dir"])
         if os.path.exists(RunFolder(run_dir).grid_config):
             # a grid's points are tested as its training tested them (evaluation_program)
