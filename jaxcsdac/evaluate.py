@@ -41,6 +41,7 @@ from jaxcsdac.train.config import TrainConfig
 from jaxcsdac.train.grid import (
     GridConfig,
     GridPoint,
+    grid_batches,
     grid_mesh,
     grid_points,
     load_grid_batch,
@@ -436,6 +437,17 @@ def point_row(point: GridPoint, index: int, per: dict, rows: list[dict],
     return row
 
 
+def batch_point_rows(per: dict, points: list[GridPoint], slots: list[int], idx: list[int],
+                     history: Callable[[int], list[dict]], episode_length: int) -> list[dict]:
+    """``point_row`` of each point in ``idx`` from one batch's test (``evaluation_program``'s
+    {name: (G, E)}, slot s holding point ``slots[s]``); ``history(i)``: point i's training
+    metrics rows."""
+    def slot(i):
+        return jax.tree.map(lambda v: v[slots.index(i)], per)
+
+    return [point_row(points[i], i, slot(i), history(i), episode_length) for i in idx]
+
+
 # The key of each env's constraint bound: it enters C alone (and the displaced starts).
 CONSTRAINT_BOUND = {"ant": "speed_limit", "cartpole": "constraint_x"}
 
@@ -505,20 +517,17 @@ def retest_grid(run_dir: str, out_dir: str, episodes: int,
     for name in (src.grid_config, src.timing):
         shutil.copyfile(name, os.path.join(out_dir, os.path.basename(name)))
     rows = []
-    for b0 in range(0, len(points), batch):
-        idx = [i for i in range(b0, min(b0 + batch, len(points))) if i in trained]
+    for b, idx, slots in grid_batches(len(points), batch):
+        idx = [i for i in idx if i in trained]
         if not idx:
             continue
-        b = b0 // batch
         os.makedirs(folder.batch(b).path, exist_ok=True)
         shutil.copyfile(src.batch(b).metrics, folder.batch(b).metrics)
         ts, _ = load_grid_batch(run_dir, b, trainer)
-        padded = [points[min(i, len(points) - 1)] for i in range(b0, b0 + batch)]
-        _, weights = point_inputs(padded, mesh)
-        per = evaluate(ts, weights)
-        batch_rows = [point_row(points[i], i, jax.tree.map(lambda v, s=i - b0: v[s], per),
-                                point_metrics(run_dir, i), trainer.env.episode_length)
-                      for i in idx]
+        _, weights = point_inputs([points[i] for i in slots], mesh)
+        batch_rows = batch_point_rows(evaluate(ts, weights), points, slots, idx,
+                                      lambda i: point_metrics(run_dir, i),
+                                      trainer.env.episode_length)
         folder.append_point_rows(batch_rows)
         rows += batch_rows
     return rows

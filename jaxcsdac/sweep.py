@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from jaxcsdac import plots
 from jaxcsdac.config import ConfigError
-from jaxcsdac.evaluate import evaluation_program, point_row
+from jaxcsdac.evaluate import batch_point_rows, evaluation_program
 from jaxcsdac.metrics import aggregate, pareto_rows, weight_key
 from jaxcsdac.train import processes
 from jaxcsdac.train.config import TrainConfig
@@ -30,6 +30,7 @@ from jaxcsdac.train.grid import (
     GridPrograms,
     batch_layout,
     check_grid_resume,
+    grid_batches,
     grid_mesh,
     grid_points,
     resumed_batch_layout,
@@ -117,11 +118,10 @@ def grid_run(cfg: TrainConfig, grid: GridConfig,
                dynamic_ncols=True, disable=not (cfg.progress and writer),
                initial=len(done) * per_point)
     try:
-        for b0 in range(0, len(points), batch):
-            idx = list(range(b0, min(b0 + batch, len(points))))
+        for b, idx, slots in grid_batches(len(points), batch):
             if all(i in done for i in idx):
                 continue
-            padded = [points[i] for i in idx + [idx[-1]] * (batch - len(idx))]
+            padded = [points[i] for i in slots]
 
             def on_chunk(steps, sps, last, idx=idx):
                 bar.update(steps)
@@ -136,12 +136,11 @@ def grid_run(cfg: TrainConfig, grid: GridConfig,
                     progress_fn({"points": idx, "iteration": last[0]["iteration"],
                                  "sps": sps, "rows": last})
 
-            ts, weights, history = train_batch(programs, cfg, padded, idx,
-                                               folder.batch(b0 // batch), on_chunk)
-            per = processes.gather(evaluate(ts, weights))
-            rows = [point_row(padded[slot], i, jax.tree.map(lambda v, s=slot: v[s], per),
-                              history[slot], trainer.env.episode_length)
-                    for slot, i in enumerate(idx)]
+            ts, weights, history = train_batch(programs, cfg, padded, idx, folder.batch(b),
+                                               on_chunk)
+            rows = batch_point_rows(processes.gather(evaluate(ts, weights)), points, slots,
+                                    idx, lambda i, h=history, b0=idx[0]: h[i - b0],
+                                    trainer.env.episode_length)
             if writer:
                 folder.append_point_rows(rows)
             done_rows += rows

@@ -272,6 +272,16 @@ def batch_layout(num_points: int, grid: GridConfig, devices: int) -> int:
     return devices * math.ceil(batch / devices)
 
 
+def grid_batches(num_points: int, batch: int) -> list[tuple[int, list[int], list[int]]]:
+    """The batches of ``batch_layout``: (batch number, its points, its slots' points) per
+    batch, the last point repeated to fill the last batch's slots."""
+    out = []
+    for b0 in range(0, num_points, batch):
+        idx = list(range(b0, min(b0 + batch, num_points)))
+        out.append((b0 // batch, idx, idx + [idx[-1]] * (batch - len(idx))))
+    return out
+
+
 def trained_batch_size(run_dir: str) -> int | None:
     """The points per batch a grid folder's batches were trained with: timing.json's, else
     the slots in its first batch's metrics log (an interrupted grid); None for no batch."""

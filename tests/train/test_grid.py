@@ -15,6 +15,8 @@ from jaxcsdac.train.__main__ import main as train_main
 from jaxcsdac.train.grid import (
     GridConfig,
     GridPrograms,
+    batch_layout,
+    grid_batches,
     grid_mesh,
     grid_points,
     resumed_batch_layout,
@@ -33,6 +35,15 @@ def test_grid_points_order_and_defaults():
     assert len(pts) == 8
     assert [(p.mu1, p.mu2, p.mu3, p.seed) for p in pts[:3]] == [
         (0.1, 50.0, 1.0, 7), (0.1, 50.0, 1.0, 8), (0.1, 50.0, 3.0, 7)]
+
+
+def test_grid_batches_cover_every_point_once_in_equal_slots():
+    # 5 points on 2 devices in batches of 2: the last batch repeats its one point
+    batch = batch_layout(5, GridConfig.from_flat({"batch_size": 2}), 2)
+    assert grid_batches(5, batch) == [(0, [0, 1], [0, 1]), (1, [2, 3], [2, 3]),
+                                      (2, [4], [4, 4])]
+    batch = batch_layout(5, GridConfig.from_flat({}), 2)  # all at once: 6 slots
+    assert grid_batches(5, batch) == [(0, [0, 1, 2, 3, 4], [0, 1, 2, 3, 4, 4])]
 
 
 @pytest.mark.slow
