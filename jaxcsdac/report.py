@@ -342,7 +342,9 @@ def runs_table_markdown(runs: dict[str, str]) -> str:
     for label, r in rows.items():
         over = " ".join(f"`{k}={v if isinstance(v, str) else json.dumps(v)}`"
                         for k, v in sorted(r["overrides"].items()))  # as the CLI takes them
-        cells = [f"{cell(r[k][0], fmt)} ± {cell(r[k][1], fmt)}" for k, fmt in cols]
+        one = r["over"] == "seeds" and r["seeds"] == 1  # a one-seed grid: no spread to show
+        cells = [cell(r[k][0], fmt) if one else f"{cell(r[k][0], fmt)} ± {cell(r[k][1], fmt)}"
+                 for k, fmt in cols]
         recovered, max_steps = recovery_cells(r["recovery"])
         lines.append(f"| {label} | {over or '(defaults)'} | {r['steps']:,} x {r['seeds']} | "
                      + " | ".join(cells) + f" | {r['last_violation']} | "

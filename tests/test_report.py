@@ -70,6 +70,16 @@ def test_rows_single_and_grid(tmp_path):
     assert "4.0 ± 2.0" in text and "4/20" in text
 
 
+def test_a_one_seed_grid_shows_its_means_without_a_spread(tmp_path):
+    grid = grid_folder(tmp_path / "g", {}, [{"violations": 2.0, "final_lambda": 1.5,
+                                             "failed_episodes": 1}])
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- BEGIN results:t -->\n<!-- END results:t -->\n")
+    assert main(["table", str(readme), "t", f"one={grid}"]) == 0
+    row = next(line for line in readme.read_text().splitlines() if line.startswith("| one |"))
+    assert "±" not in row and "| 2.0 |" in row and "| 1.5 |" in row and "1/10" in row
+
+
 def test_a_grid_of_several_weights_is_refused(tmp_path):
     grid = grid_folder(tmp_path / "g", {}, [{"failed_episodes": 0, "final_lambda": 1.0},
                                             {"failed_episodes": 0, "final_lambda": 1.0,
