@@ -145,7 +145,9 @@ def test_held_input_is_the_sample_or_pi_l0s_mean():
     np.testing.assert_array_equal(np.asarray(b.u_raw), np.asarray(a.u_raw))
     np.testing.assert_array_equal(np.asarray(b.logp_l0), np.asarray(a.logp_l0))
     mu, _ = mean.nets.control_policy.apply(params["pi_l0"], mean._control_input(o0, b.beta))
-    np.testing.assert_allclose(np.asarray(b.u_hold), np.asarray(mu), rtol=1e-6)
+    # The same mean in another program (the vmapped act vs one apply): float32 rounding
+    # differs between CPUs' kernels by an ulp of the net's O(1) activations.
+    np.testing.assert_allclose(np.asarray(b.u_hold), np.asarray(mu), rtol=1e-5, atol=1e-6)
     assert float(np.abs(np.asarray(b.u_hold - b.u_raw)).max()) > 0.1  # noise not held
 
 
