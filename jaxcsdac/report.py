@@ -323,6 +323,15 @@ def recovery_cells(recovery: dict | None) -> tuple[str, str]:
             "none" if mx is None else str(mx))
 
 
+def mean_spread(v: tuple[float, float] | None, fmt: str, one: bool) -> str:
+    """A table cell "mean ± std" (the mean alone when ``one``: one seed, no spread); —
+    for a value not recorded (None, or NaN in either part)."""
+    if v is None:
+        return "—"
+    mean, std = ("—" if math.isnan(x) else fmt.format(x) for x in v)
+    return mean if one else f"{mean} ± {std}"
+
+
 def runs_table_markdown(runs: dict[str, str]) -> str:
     """{label: run_dir} -> a Markdown table, one row per run; an Ant table adds the mean
     forward speed (—: a run evaluated before it was recorded)."""
@@ -336,15 +345,11 @@ def runs_table_markdown(runs: dict[str, str]) -> str:
              + " | last violation step | failed episodes | recovered | max recovery steps |",
              "|---" * (len(cols) + 7) + "|"]
 
-    def cell(value, fmt):
-        return "—" if math.isnan(value) else fmt.format(value)
-
     for label, r in rows.items():
         over = " ".join(f"`{k}={v if isinstance(v, str) else json.dumps(v)}`"
                         for k, v in sorted(r["overrides"].items()))  # as the CLI takes them
         one = r["over"] == "seeds" and r["seeds"] == 1  # a one-seed grid: no spread to show
-        cells = [cell(r[k][0], fmt) if one else f"{cell(r[k][0], fmt)} ± {cell(r[k][1], fmt)}"
-                 for k, fmt in cols]
+        cells = [mean_spread(r[k], fmt, one) for k, fmt in cols]
         recovered, max_steps = recovery_cells(r["recovery"])
         lines.append(f"| {label} | {over or '(defaults)'} | {r['steps']:,} x {r['seeds']} | "
                      + " | ".join(cells) + f" | {r['last_violation']} | "
@@ -412,9 +417,7 @@ def power_table_markdown(runs: dict[str, str]) -> str:
         episodes.update(r["episodes"])
 
         def pm(v, fmt, one=r["seeds"] == 1):  # one seed: no spread over seeds to show
-            if v is None:
-                return "—"
-            return fmt.format(v[0]) if one else f"{fmt.format(v[0])} ± {fmt.format(v[1])}"
+            return mean_spread(v, fmt, one)
 
         delivered = "—" if r["delivered"] is None else f"{100 * r['delivered']:.2f}%"
         lines.append(
