@@ -19,13 +19,11 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 
 def pytest_configure(config):
-    """The default tier compiles many small programs and runs each briefly: there LLVM's
-    optimizations are turned off (about half the compile time; the same operations, XLA's
-    own graph passes and fusion still run; every test compares programs built under the
-    same flags, which the CLI tests' subprocesses inherit). The slow tier (``-m slow``)
-    trains for longer and keeps XLA's default. Runs before any test module imports JAX."""
-    if "slow" in (config.option.markexpr or "").replace("not slow", ""):
-        return
+    """Both tiers compile many small programs and run each briefly: LLVM's optimizations are
+    turned off (about half the compile time; the same operations, XLA's own graph passes and
+    fusion still run; every test compares programs built under the same flags, which the
+    CLI tests' subprocesses and the benchmarks' workers inherit). No test asserts a time, so
+    the slower code costs nothing a test reads. Runs before any test module imports JAX."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_optimization_level" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()

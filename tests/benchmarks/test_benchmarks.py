@@ -32,18 +32,22 @@ def _run(tmp_path, *args) -> dict:
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_quick_cartpole_suite(tmp_path):
-    report, md = _run(tmp_path, "envs=[cartpole]", "batches=[4]", "devices=[1]")
+def test_quick_cartpole_suite_two_devices(tmp_path):
+    """Cart-pole at 1 and 2 host devices (one worker each; at 2 every program is pmapped)."""
+    report, md = _run(tmp_path, "envs=[cartpole]", "batches=[4]", "multi_batches=[4]",
+                      "devices=[1,2]")
     rows = report["rows"]
-    assert {r["level"] for r in rows} == LEVELS
+    assert {(r["level"], r["devices"]) for r in rows} == {(lv, d) for lv in LEVELS
+                                                          for d in (1, 2)}
     for r in rows:
-        assert r["env"] == "cartpole" and r["batch"] == 4 and r["devices"] == 1
+        assert r["env"] == "cartpole" and r["batch"] == 4
         for k in ("env_steps_per_s", "compile_s", "median_call_s", "steps_per_call"):
             assert r[k] > 0, k
     goals = {g["goal"] for g in report["goals"]}
     assert goals == {"train_vs_rollout"}
-    assert "| train_vs_rollout | 1 | 4 |" in md
-    assert report["workers"][0]["peak_rss_mb"] > 0
+    assert "| train_vs_rollout | 1 | 4 |" in md and "| train_vs_rollout | 2 | 4 |" in md
+    assert [w["devices"] for w in report["workers"]] == [1, 2]
+    assert all(w["peak_rss_mb"] > 0 for w in report["workers"])
 
     # the README block is generated from benchmarks.md by the readme command
     readme = tmp_path / "README.md"
@@ -58,16 +62,18 @@ def test_quick_cartpole_suite(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(1500)
-def test_quick_ant_suite_two_devices(tmp_path):
-    """Ant with both physics engines, the references and 2 host devices (minutes)."""
-    report, md = _run(tmp_path, "envs=[ant]", "batches=[4]", "multi_batches=[4]",
-                      "brax_batches=[4]", "ant_train_batches=[4]", "devices=[1,2]")
+def test_quick_ant_suite(tmp_path):
+    """Ant with both physics engines and the references, on one device (minutes; the 2-device
+    worker is the cart-pole suite's: its programs are the same pmap over any env)."""
+    report, md = _run(tmp_path, "envs=[ant]", "batches=[4]", "brax_batches=[4]",
+                      "ant_train_batches=[4]", "devices=[1]")
     rows = report["rows"]
     assert {(r["physics"], r["level"], r["devices"]) for r in rows} == {
-        (p, lv, d) for p in ("mjx", "native") for lv in LEVELS for d in (1, 2)}
+        (p, lv, 1) for p in ("mjx", "native") for lv in LEVELS}
     kinds = {(r["kind"], r.get("devices", 1)) for r in report["references"]}
-    assert {("raw_mjx_step", 1), ("raw_mjx_step", 2), ("brax_ppo", 1), ("brax_ppo", 2),
-            ("native_mj_step", 1)} <= kinds
+    assert {("raw_mjx_step", 1), ("brax_ppo", 1), ("native_mj_step", 1),
+            ("mujoco_rollout", 1)} <= kinds
+    assert not any("error" in r for r in report["references"])
     goals = {g["goal"] for g in report["goals"]}
     assert {"csdac_train_vs_brax_ppo", "csdac_native_train_vs_brax_ppo", "fused_env_vs_raw_mjx",
             "train_vs_rollout", "ant_train_compile_s"} <= goals

@@ -9,7 +9,7 @@ from support import TINY
 from jaxcsdac.cli import run_cli
 from jaxcsdac.config import ConfigError
 from jaxcsdac.envs import Weights
-from jaxcsdac.evaluate import EVAL_SEED, agent_policy, run_episodes
+from jaxcsdac.evaluate import EVAL_SEED, agent_policy, episode_rollouts
 from jaxcsdac.sweep import evaluation_program
 from jaxcsdac.train.__main__ import main as train_main
 from jaxcsdac.train.grid import (
@@ -56,14 +56,17 @@ def test_grid_batch_equals_single_runs():
     final, metrics, weights = train_grid_batch(GridPrograms(trainer, mesh), points, chunk=2)
     per = evaluation_program(trainer, mesh, cfg.eval_episodes)(final, weights)
     train = jax.jit(trainer.train)
+    # one single-run test program for every point (its state and weights as arguments)
+    test = jax.jit(lambda ts, w: episode_rollouts(trainer.env, agent_policy(trainer, ts),
+                                                  jax.random.PRNGKey(EVAL_SEED),
+                                                  cfg.eval_episodes, w)[0])
     for g, p in enumerate(points):
-        ts, m = train(jax.random.PRNGKey(p.seed), Weights.create(p.mu1, p.mu2, p.mu3))
+        w = Weights.create(p.mu1, p.mu2, p.mu3)
+        ts, m = train(jax.random.PRNGKey(p.seed), w)
         for k in ("return", "updates_per_episode", "power_w", "lambda", "loss_v0"):
             np.testing.assert_allclose(np.asarray(metrics[k][g]), np.asarray(m[k]),
                                        rtol=1e-4, atol=1e-5, err_msg=f"point {g} {k}")
-        single, _ = run_episodes(trainer.env, agent_policy(trainer, ts),
-                                 jax.random.PRNGKey(EVAL_SEED), cfg.eval_episodes,
-                                 Weights.create(p.mu1, p.mu2, p.mu3))
+        single = test(ts, w)
         for k in ("episode_length", "updates", "mean_power_w", "network_return"):
             np.testing.assert_allclose(np.asarray(per[k][g]), np.asarray(single[k]),
                                        rtol=1e-4, atol=1e-6, err_msg=f"point {g} {k}")
