@@ -58,9 +58,20 @@ def test_resume_with_changed_config_is_refused(tmp_path):
                                        "mu1": 0.7}))
 
 
-def cli(*args, module="jaxcsdac.train", timeout=120):
+def cli_env(optimized: bool = False) -> dict:
+    """The CLI's environment: this session's, or (``optimized``) without the test tiers'
+    ``--xla_backend_optimization_level=0`` (tests/conftest.py), for the tests whose time
+    goes into running thousands of iterations rather than compiling them."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    if optimized:
+        env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
+                                    if "xla_backend_optimization_level" not in f)
+    return env
+
+
+def cli(*args, module="jaxcsdac.train", timeout=120, optimized=False):
     return subprocess.run([sys.executable, "-m", module, *args], capture_output=True,
-                          text=True, timeout=timeout, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+                          text=True, timeout=timeout, env=cli_env(optimized))
 
 
 def in_process(main, argv, capsys):
@@ -108,12 +119,13 @@ def test_tiny_budget_learns_via_cli(tmp_path):
     where the sampled policy kept all 20 episodes to 300 steps)."""
     run_dir = tmp_path / "learn"
     out = cli("env=cartpole", "total_env_steps=400000", "num_envs=64", "log_every=25",
-              "eval_episodes=20", "progress=false", f"run_dir={run_dir}", timeout=800)
+              "eval_episodes=20", "progress=false", f"run_dir={run_dir}", timeout=800,
+              optimized=True)
     assert out.returncode == 0, out.stderr[-2000:]
     with open(run_dir / "eval.json") as f:
         assert json.load(f)["deterministic"] is True  # the train CLI's own test: the argmax
     ev = cli(f"run_dir={run_dir}", "episodes=20", "recovery_episodes=0", "deterministic=false",
-             module="jaxcsdac.evaluate", timeout=300)
+             module="jaxcsdac.evaluate", timeout=300, optimized=True)
     assert ev.returncode == 0 and "episode_length" in ev.stdout
     with open(run_dir / "eval.json") as f:
         trained = json.load(f)
@@ -134,11 +146,13 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(tmp_path):
     args = ["env=cartpole", "num_envs=16", "unroll_length=16", "total_env_steps=51200",
             "update_epochs=2", "num_minibatches=2", "hidden=[16,16]", "log_every=5",
             "eval_episodes=2", "progress=false"]
-    full = cli(*args, f"run_dir={tmp_path / 'full'}", timeout=600)
+    # all three processes under the same flags (their rows are compared exactly)
+    full = cli(*args, f"run_dir={tmp_path / 'full'}", timeout=600, optimized=True)
     assert full.returncode == 0, full.stderr[-2000:]
     part = tmp_path / "part"
     proc = subprocess.Popen([sys.executable, "-m", "jaxcsdac.train", *args, f"run_dir={part}"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=cli_env(optimized=True))
     deadline = time.time() + 600
     while time.time() < deadline:
         ck = part / "checkpoints"
@@ -149,7 +163,7 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(tmp_path):
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
     assert not (part / "eval.json").exists()  # it really died mid-run
-    resumed = cli(*args, f"run_dir={part}", "resume=true", timeout=600)
+    resumed = cli(*args, f"run_dir={part}", "resume=true", timeout=600, optimized=True)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert rows(part) == rows(tmp_path / "full")
 
