@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from support import TINY, Killed, kill_after
+from support import TINY, Killed, environ_without_xla_flag, kill_after
 
 from jaxcsdac.config import ConfigError
 from jaxcsdac.sweep import format_grid_table, grid_run
@@ -82,9 +82,7 @@ def test_two_host_devices_give_the_same_points(one_device_grid, tmp_path):
     args += [f"run_dir={two}", "grid.mu1=[0.1,1.0]", "grid.seeds=2", "grid.batch_size=2",
              "grid.devices=2"]
     # the session's XLA flags without a host device count (grid.devices sets it)
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
-                     if "host_platform_device_count" not in f)
-    env = {**os.environ, "XLA_FLAGS": flags}
+    env = environ_without_xla_flag("host_platform_device_count")
     res = subprocess.run([sys.executable, "-m", "jaxcsdac.train", *args], env=env,
                          capture_output=True, text=True, timeout=800)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -106,10 +104,9 @@ def test_a_grid_trained_on_two_host_devices_resumes_and_loads_on_one(tmp_path):
 
     run_dir = str(tmp_path / "two")
     args = [f"{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in TINY.items()]
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
-                     if "host_platform_device_count" not in f)
     res = subprocess.run([sys.executable, "-m", "jaxcsdac.train", *args, f"run_dir={run_dir}",
-                          "grid.seeds=3", "grid.devices=2"], env={**os.environ, "XLA_FLAGS": flags},
+                          "grid.seeds=3", "grid.devices=2"],
+                         env=environ_without_xla_flag("host_platform_device_count"),
                          capture_output=True, text=True, timeout=800)
     assert res.returncode == 0, res.stderr[-2000:]
     before = point_rows(run_dir)

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from support import TINY, Killed, kill_after
+from support import TINY, Killed, environ_without_xla_flag, kill_after
 
 import jaxcsdac.train.host_loop
 from jaxcsdac.cli import run_cli
@@ -62,11 +62,8 @@ def cli_env(optimized: bool = False) -> dict:
     """The CLI's environment: this session's, or (``optimized``) without the test tiers'
     ``--xla_backend_optimization_level=0`` (tests/conftest.py), for the tests whose time
     goes into running thousands of iterations rather than compiling them."""
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    if optimized:
-        env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
-                                    if "xla_backend_optimization_level" not in f)
-    return env
+    env = environ_without_xla_flag("xla_backend_optimization_level") if optimized else os.environ
+    return {**env, "JAX_PLATFORMS": "cpu"}
 
 
 def cli(*args, module="jaxcsdac.train", timeout=120, optimized=False):
