@@ -72,7 +72,9 @@ class SACConfig:
     None: num_timesteps (capped at 2^20); Brax's (256, 256) networks; observations
     normalized; num_evals 1 Brax-side evaluation at the end on num_eval_envs 8 envs (a
     300-step Ant evaluation costs 30-45 s here whatever its width; it is progress
-    only: the reported test is ``evaluate_sac``); episode_length None: the ICPS env's (300).
+    only: the reported test is ``evaluate_sac``); episode_length None: the ICPS env's (300);
+    periodic False: SAC also chooses beta (the paper's comparison); True: beta = 1 at every
+    step (the time-triggered SAC, a diagnosis of the trigger's passive trap).
     """
 
     num_timesteps: int = param(200_000, ge=1)
@@ -93,6 +95,7 @@ class SACConfig:
     num_eval_envs: int = param(8, ge=1)
     deterministic_eval: bool = True
     first_module_weight: float = param(1.0, ge=0.0)
+    periodic: bool = False
     seed: int = param(0, ge=0)
 
     def __post_init__(self):
@@ -122,7 +125,8 @@ def make_brax_env(env: str | ICPSEnv | BraxICPSEnv, weights: Weights,
                   cfg: SACConfig | None = None) -> BraxICPSEnv:
     """The adapter SAC trains on (auto-reset off, reward R^0 + w R^1 under ``weights``)."""
     cfg = SACConfig() if cfg is None else cfg
-    return BraxICPSEnv(_icps_env(env), weights, first_module_weight=cfg.first_module_weight)
+    return BraxICPSEnv(_icps_env(env), weights, first_module_weight=cfg.first_module_weight,
+                       periodic=cfg.periodic)
 
 
 def train_sac(env: str | ICPSEnv | BraxICPSEnv, weights: Weights, cfg: SACConfig | None = None,
@@ -172,29 +176,36 @@ def train_sac(env: str | ICPSEnv | BraxICPSEnv, weights: Weights, cfg: SACConfig
 
 
 def sac_policy(env: ICPSEnv | BraxICPSEnv, make_policy: Callable, params: Any,
-               deterministic: bool = True) -> Callable[[ICPSState, jax.Array], ICPSAction]:
-    """A trained SAC policy as a ``jaxcsdac.evaluate.Policy`` over one ICPS state."""
+               deterministic: bool = True, periodic: bool = False
+               ) -> Callable[[ICPSState, jax.Array], ICPSAction]:
+    """A trained SAC policy as a ``jaxcsdac.evaluate.Policy`` over one ICPS state;
+    ``periodic``: the ``SACConfig.periodic`` it was trained with (beta = 1 at every step)."""
+    if isinstance(env, BraxICPSEnv) and env.periodic != periodic:
+        raise ConfigError(f"periodic={periodic}, but the SAC env was built with "
+                          f"periodic={env.periodic}")
     icps = _icps_env(env)
     inference = make_policy(params, deterministic=deterministic)
 
     def policy(state: ICPSState, key: jax.Array) -> ICPSAction:
         obs = jnp.concatenate([state.obs.base, state.obs.first])
         action, _ = inference(obs, key)
-        return decode_action(icps, action)
+        return decode_action(icps, action, periodic)
 
     return policy
 
 
 def evaluate_sac(env: ICPSEnv | BraxICPSEnv, make_policy: Callable, params: Any,
                  weights: Weights, episodes: int = 50, seed: int = 12345,
-                 deterministic: bool = True, run_dir: str | None = None) -> dict:
+                 deterministic: bool = True, run_dir: str | None = None,
+                 periodic: bool = False) -> dict:
     """The test protocol of CSDAC (``evaluate.run_episodes``, ``episodes`` episodes of the
-    env's episode length) with the SAC policy; returns ``evaluate.summarize``'s eval.json
-    structure (plus ``deterministic``), written to ``run_dir/eval.json`` when given."""
+    env's episode length) with the SAC policy (``periodic``: as ``sac_policy``); returns
+    ``evaluate.summarize``'s eval.json structure (plus ``deterministic``), written to
+    ``run_dir/eval.json`` when given."""
 
     check_positive_int("episodes", episodes)
     icps = _icps_env(env)
-    policy = sac_policy(icps, make_policy, params, deterministic)
+    policy = sac_policy(env, make_policy, params, deterministic, periodic)
     per, _ = run_episodes(icps, policy, jax.random.PRNGKey(seed), episodes, weights)
     summary = summarize(per, icps.episode_length)
     summary["deterministic"] = deterministic
@@ -231,7 +242,7 @@ def main(argv: list[str]) -> int:
 
     make_policy, params, metrics = train_sac(env, weights, cfg, progress)
     summary = evaluate_sac(env, make_policy, params, weights, episodes, seed=eval_seed,
-                           run_dir=run_dir)
+                           run_dir=run_dir, periodic=cfg.periodic)
     if run_dir is not None:
         with open(os.path.join(run_dir, "train_metrics.json"), "w") as f:
             json.dump({"config": dataclasses.asdict(cfg), "env": name, "metrics": metrics},

@@ -2,7 +2,7 @@
 on it as baselines (the paper's Section IV: unconstrained RL).
 
 Brax's learners emit one flat action in [-1, 1]^D, decoded here into the cascade's action:
-  a[0] > 0                      -> beta = 1
+  a[0] > 0                      -> beta = 1 (always 1 when ``periodic``: a[0] is ignored)
   a[1 : 1+m]                    -> u
   a[1+m : 1+m+J(N+1)] (J, N+1)  -> A = argmax per sub-carrier (N: unassigned)
   a[-J:]                        -> P on the env's log power scale ((a + 1) / 2 in [0, 1])
@@ -37,13 +37,17 @@ def flat_action_size(icps: ICPSEnv) -> int:
     return 1 + m + j * (n + 1) + j
 
 
-def decode_action(icps: ICPSEnv, action: jax.Array) -> ICPSAction:
-    """(flat_action_size,) in [-1, 1] -> the cascade's action (the module docstring's map)."""
+def decode_action(icps: ICPSEnv, action: jax.Array, periodic: bool = False) -> ICPSAction:
+    """(flat_action_size,) in [-1, 1] -> the cascade's action (the module docstring's map).
+
+    ``periodic``: beta = 1 at every step (the time-triggered learner, as CSDAC's
+    ``periodic``), so the learner only chooses u and the downlink."""
     j, n, m = icps.num_subcarriers, icps.num_users, icps.control_size
     logits = action[1 + m: 1 + m + j * (n + 1)].reshape(j, n + 1)
     level = (jnp.clip(action[-j:], -1.0, 1.0) + 1.0) / 2.0
+    beta = jnp.ones((), jnp.int32) if periodic else (action[0] > 0).astype(jnp.int32)
     return ICPSAction(
-        beta=(action[0] > 0).astype(jnp.int32),
+        beta=beta,
         u=jnp.clip(action[1: 1 + m], -1.0, 1.0),
         assign=jnp.argmax(logits, -1).astype(jnp.int32),
         power=power_from_unit(level, icps.params),
@@ -51,12 +55,14 @@ def decode_action(icps: ICPSEnv, action: jax.Array) -> ICPSAction:
 
 
 class BraxICPSEnv(Env):
-    def __init__(self, env: ICPSEnv, weights: Weights, first_module_weight: float = 1.0):
+    def __init__(self, env: ICPSEnv, weights: Weights, first_module_weight: float = 1.0,
+                 periodic: bool = False):
         if env.cfg.auto_reset:
             env = dataclasses.replace(env, cfg=dataclasses.replace(env.cfg, auto_reset=False))
         self.icps = env
         self.weights = weights
         self.first_module_weight = float(first_module_weight)
+        self.periodic = bool(periodic)
 
     @property
     def observation_size(self) -> int:
@@ -71,7 +77,7 @@ class BraxICPSEnv(Env):
         return "mjx" if self.icps.name == "ant" else "jax"
 
     def decode(self, action: jax.Array) -> ICPSAction:
-        return decode_action(self.icps, action)
+        return decode_action(self.icps, action, self.periodic)
 
     def _obs(self, s) -> jax.Array:
         return jnp.concatenate([s.obs.base, s.obs.first])

@@ -36,7 +36,7 @@ def trained(env):
     ("num_timesteps", 0), ("num_envs", -1), ("batch_size", 1.5), ("learning_rate", 0.0),
     ("discounting", 1.5), ("reward_scaling", -1.0), ("tau", 0.0), ("seed", -1),
     ("episode_length", 0), ("min_replay_size", 10_000_000), ("max_replay_size", 8),
-    ("first_module_weight", -0.1), ("normalize_observations", 1),
+    ("first_module_weight", -0.1), ("normalize_observations", 1), ("periodic", 1),
     ("hidden_layer_sizes", ()), ("hidden_layer_sizes", (64, 0)),
 ])
 def test_config_names_the_bad_key(key, value):
@@ -62,6 +62,14 @@ def test_adapter_leaves_truncation_to_brax(env):
         state = step(state, hold)
     np.testing.assert_array_equal(state.done, 1.0)
     np.testing.assert_array_equal(state.info["truncation"], 1.0)
+
+
+def test_a_periodic_env_refuses_a_free_trigger_policy(env):
+    benv = make_brax_env(env, W, SACConfig(periodic=True))
+    assert benv.periodic
+    with pytest.raises(ConfigError, match="^periodic=False, but the SAC env was built with "
+                                          "periodic=True"):
+        sac_policy(benv, make_policy=None, params=None, periodic=False)
 
 
 @pytest.mark.slow

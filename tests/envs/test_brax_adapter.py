@@ -23,6 +23,19 @@ def test_decode_round_trip():
     np.testing.assert_allclose(act.power, env.icps.params.max_power_w, rtol=1e-5)
 
 
+def test_periodic_decode_sends_at_every_step_and_keeps_the_rest():
+    """``periodic``: beta = 1 whatever a[0] says; u, A and P decode as without it."""
+    free, periodic = (BraxICPSEnv(make_env("cartpole"), W, periodic=p) for p in (False, True))
+    a = jax.random.uniform(jax.random.PRNGKey(0), (32, free.action_size), minval=-1, maxval=1)
+    a = a.at[:16, 0].set(-0.5).at[16:, 0].set(0.5)
+    got, want = jax.vmap(periodic.decode)(a), jax.vmap(free.decode)(a)
+    np.testing.assert_array_equal(got.beta, np.ones(32, np.int32))
+    np.testing.assert_array_equal(want.beta, np.repeat([0, 1], 16))
+    for name in ("u", "assign", "power"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    assert got.beta.dtype == want.beta.dtype
+
+
 def test_brax_training_wrappers_run_and_reset():
     env = training.wrap(BraxICPSEnv(make_env("cartpole"), W), episode_length=300)
     state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), 8))
