@@ -219,6 +219,16 @@ def evaluate_sac(env: ICPSEnv | BraxICPSEnv, make_policy: Callable, params: Any,
 _CLI_KEYS = {"env", "run_dir", "eval_episodes", "eval_seed"}
 
 
+def run_record(cfg: SACConfig, env: str, env_overrides: dict, weights: Weights,
+               eval_episodes: int, eval_seed: int, metrics: dict) -> dict:
+    """What a SAC run folder's train_metrics.json holds: everything the command set (SAC's
+    config, the env and its overrides, the reward weights, the test's episodes and seed),
+    so that the folder alone says what was run, and Brax's final metrics."""
+    return {"config": dataclasses.asdict(cfg), "env": env, "env_overrides": dict(env_overrides),
+            "weights": {k: float(getattr(weights, k)) for k in ("mu1", "mu2", "mu3")},
+            "eval_episodes": eval_episodes, "eval_seed": eval_seed, "metrics": metrics}
+
+
 def main(argv: list[str]) -> int:
     args = parse_overrides(argv)
     name = str(args.pop("env", "cartpole"))
@@ -232,7 +242,8 @@ def main(argv: list[str]) -> int:
                                               if k in args}}).weights
     sac_keys = field_names(SACConfig)
     cfg = SACConfig(**{k: v for k, v in args.items() if k in sac_keys})
-    env = make_env(name, **{k: v for k, v in args.items() if k not in sac_keys})
+    env_overrides = {k: v for k, v in args.items() if k not in sac_keys}
+    env = make_env(name, **env_overrides)
 
     def progress(step: int, m: dict) -> None:
         ret = m.get("eval/episode_reward", math.nan)
@@ -245,8 +256,8 @@ def main(argv: list[str]) -> int:
                            run_dir=run_dir, periodic=cfg.periodic)
     if run_dir is not None:
         with open(os.path.join(run_dir, "train_metrics.json"), "w") as f:
-            json.dump({"config": dataclasses.asdict(cfg), "env": name, "metrics": metrics},
-                      f, indent=1)
+            json.dump(run_record(cfg, name, env_overrides, weights, episodes, eval_seed,
+                                 metrics), f, indent=1)
         brax_model.save_params(os.path.join(run_dir, "sac_params"), params)
     print(f"SAC: {cfg.num_timesteps} env steps in {metrics['sac/wall_s']:.0f} s "
           f"({metrics['sac/env_steps_per_s']:.0f} steps/s overall, "

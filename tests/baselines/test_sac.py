@@ -1,6 +1,8 @@
 """The SAC baseline: Brax's SAC on the ICPS env through its Brax adapter, tested with the
 same protocol as CSDAC (cart-pole, a tiny budget: this checks the plumbing, not learning)."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,7 +10,7 @@ import pytest
 from brax.envs.wrappers import training
 
 from jaxcsdac.baselines import SACConfig, evaluate_sac, sac_policy, train_sac
-from jaxcsdac.baselines.sac import make_brax_env
+from jaxcsdac.baselines.sac import make_brax_env, run_record
 from jaxcsdac.config import ConfigError
 from jaxcsdac.envs import Weights, make_env
 from jaxcsdac.evaluate import EVAL_METRICS
@@ -70,6 +72,18 @@ def test_a_periodic_env_refuses_a_free_trigger_policy(env):
     with pytest.raises(ConfigError, match="^periodic=False, but the SAC env was built with "
                                           "periodic=True"):
         sac_policy(benv, make_policy=None, params=None, periodic=False)
+
+
+def test_the_run_record_says_what_was_run():
+    """train_metrics.json: SAC's config, the env's overrides, the weights and the test."""
+    cfg = SACConfig(num_timesteps=50_000, periodic=True)
+    rec = json.loads(json.dumps(run_record(cfg, "ant", {"physics": "native"}, W, 50, 7,
+                                           {"sac/wall_s": 1.0})))
+    assert rec["config"]["num_timesteps"] == 50_000 and rec["config"]["periodic"] is True
+    assert rec["env"] == "ant" and rec["env_overrides"] == {"physics": "native"}
+    assert rec["weights"] == pytest.approx({"mu1": 0.2, "mu2": 100.0, "mu3": 1.0})
+    assert (rec["eval_episodes"], rec["eval_seed"]) == (50, 7)
+    assert rec["metrics"] == {"sac/wall_s": 1.0}
 
 
 @pytest.mark.slow
