@@ -5,9 +5,9 @@ import tempfile
 # Tests compare float32 JAX against float64 references; keep JAX on CPU and quiet.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # One compile per program for the whole session: many tests build the same tiny trainer,
-# and XLA's persistent cache (a fresh folder per session, inherited by the CLI tests'
-# subprocesses) turns each later compile of an identical program into a load. A hit runs
-# the same executable, so no number changes.
+# and XLA's persistent cache (a fresh folder per session, inherited by pytest-xdist's
+# workers and the CLI tests' subprocesses) turns each later compile of an identical program
+# into a load. A hit runs the same executable, so no number changes.
 _CACHE = None
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxcsdac-xla-")
