@@ -7,7 +7,8 @@ folder's eval.json, a grid run folder's grid.csv, or a benchmark's Markdown file
 ``python -m jaxcsdac.report compare OUT.png LABEL=RUN_DIR ... [keys=[METRIC,...]]`` draws their
 learning curves side by side (the default panels, or the training-log metrics named);
 ``python -m jaxcsdac.report table PAGE.md NAME LABEL=RUN_DIR ...`` writes one row per run
-(single or grid) into block NAME; ``... power PAGE.md NAME LABEL=RUN_DIR ...`` the same with
+(single or grid; RUN_DIR,RUN_DIR,... pools folders of one config as one row's seeds) into
+block NAME; ``... power PAGE.md NAME LABEL=RUN_DIR ...`` the same with
 the downlink's columns (power against the allocator's); ``python -m jaxcsdac.report keys
 docs/config.md`` writes the table of config keys.
 """
@@ -217,15 +218,18 @@ def _resolved_flat(cfg) -> dict:
 
 def run_row(run_dir: str) -> dict:
     """One run's test metrics: a grid folder's mean ± std over its seeds (one weight triple),
-    or a single run's mean ± std over its test episodes; with the final training lambda."""
-    tcfg = load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
+    or a single run's mean ± std over its test episodes; with the final training lambda.
+    ``run_dir`` may join several folders with "," (one config trained apart, a seed or more
+    in each): one row, the mean ± std over all their seeds."""
+    dirs = run_dir.split(",")
+    tcfg = _pooled_config(dirs)  # a missing or corrupt folder: one ConfigError line
     metrics = (*EVAL_METRICS, "final_lambda")
-    folder = RunFolder(run_dir)
-    if os.path.exists(folder.grid_points):
-        rows = folder.read_point_rows()
-        if len({weight_key(r) for r in rows}) != 1:
-            raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
-                             "use `report PAGE.md NAME RUN_DIR` for its table")
+    folder = RunFolder(dirs[0])
+    if len(dirs) > 1 or os.path.exists(folder.grid_points):
+        rows = [r for d in dirs for r in _seed_rows(d)]
+        seeds = [r["seed"] for r in rows]
+        if len(set(seeds)) != len(seeds):
+            raise SystemExit(f"error: {run_dir}: a seed twice among the folders ({seeds})")
         vals = {k: [r.get(k, math.nan) for r in rows] for k in metrics}
         row = {k: ((math.nan, math.nan) if any(map(math.isnan, v))  # not recorded then
                    else (statistics.fmean(v), statistics.pstdev(v))) for k, v in vals.items()}
@@ -247,6 +251,37 @@ def run_row(run_dir: str) -> dict:
     row["overrides"] = _overrides(tcfg)
     row["env"] = tcfg.env
     return row
+
+
+def _pooled_config(dirs: list[str]):
+    """The config of folders pooled into one row: the first's, after checking that every
+    folder trained the same one (the same overrides and env steps; seeds may differ)."""
+    cfgs = [load_config(d) for d in dirs]
+    sig = [(_overrides(c), c.num_iterations * c.steps_per_iteration) for c in cfgs]
+    for d, s in zip(dirs[1:], sig[1:], strict=True):
+        if s != sig[0]:
+            raise SystemExit(f"error: {d}: not the config of {dirs[0]} ({s[0]}, {s[1]:,} env "
+                             f"steps against {sig[0][0]}, {sig[0][1]:,}); only seeds may "
+                             "differ between folders pooled into one row")
+    return cfgs[0]
+
+
+def _seed_rows(run_dir: str) -> list[dict]:
+    """A folder's test metrics per training seed, as a grid's point rows: its points (one
+    weight triple), or a single run's eval.json means with its seed and final lambda."""
+    folder = RunFolder(run_dir)
+    if os.path.exists(folder.grid_points):
+        rows = folder.read_point_rows()
+        if len({weight_key(r) for r in rows}) != 1:
+            raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
+                             "use `report PAGE.md NAME RUN_DIR` for its table")
+        return rows
+    ev = folder.read_json(folder.eval)
+    return [{**ev["mean"], "seed": load_config(run_dir).seed,
+             "final_lambda": read_metrics(run_dir)[-1]["lambda"],
+             "last_violation_step": ev.get("last_violation_step", "n/a"),
+             "failed_episodes": ev["episodes"] - ev["full_length_episodes"],
+             "episodes": ev["episodes"], "recovery": ev.get("recovery")}]
 
 
 def _latest(steps: list) -> str:
@@ -375,19 +410,11 @@ def power_row(run_dir: str) -> dict:
     """One run's downlink against the allocator: per training seed (a grid folder's points,
     or one run's eval.json), the radiated power, the allocator's on the same test steps,
     their ratio, the URLLC and eMBB margins over need (dB), the share of updates delivered,
-    and the eMBB QoS ratio less the allocator's."""
-    load_config(run_dir)  # a missing or corrupt folder: one ConfigError line
-    folder = RunFolder(run_dir)
-    if os.path.exists(folder.grid_points):
-        seeds = [{**{k: r[k] for k in _POWER_MEANS}, **{k: r.get(k) for k in _POWER_SUMMARY},
-                  "episodes": r["episodes"]} for r in folder.read_point_rows()]
-    else:
-        if not os.path.exists(folder.eval):
-            raise SystemExit(f"error: {run_dir}: no eval.json and no grid points yet (a run "
-                             "still training, or one killed before its evaluation)")
-        ev = folder.read_json(folder.eval)
-        seeds = [{**{k: ev["mean"][k] for k in _POWER_MEANS},
-                  **{k: ev.get(k) for k in _POWER_SUMMARY}, "episodes": ev["episodes"]}]
+    and the eMBB QoS ratio less the allocator's. Several folders joined by ",": their seeds
+    pooled, as in ``run_row``."""
+    dirs = run_dir.split(",")
+    _pooled_config(dirs)  # a missing or corrupt folder: one ConfigError line
+    seeds = [s for d in dirs for s in _power_seeds(d)]
     if any(r["power_ratio"] is None for r in seeds):
         raise SystemExit(f"error: {run_dir}: evaluated before the downlink audit; "
                          f"re-run `python -m jaxcsdac.evaluate run_dir={run_dir}`")
@@ -403,6 +430,20 @@ def power_row(run_dir: str) -> dict:
         "delivered": sum(r["delivered_updates"] for r in seeds) / updates if updates else None,
         "qos_gap": min(r["embb_qos_ratio"] - r["reference_embb_qos_ratio"] for r in seeds),
     }
+
+
+def _power_seeds(run_dir: str) -> list[dict]:
+    """A folder's downlink numbers per training seed (``power_row``'s inputs)."""
+    folder = RunFolder(run_dir)
+    if os.path.exists(folder.grid_points):
+        return [{**{k: r[k] for k in _POWER_MEANS}, **{k: r.get(k) for k in _POWER_SUMMARY},
+                 "episodes": r["episodes"]} for r in folder.read_point_rows()]
+    if not os.path.exists(folder.eval):
+        raise SystemExit(f"error: {run_dir}: no eval.json and no grid points yet (a run "
+                         "still training, or one killed before its evaluation)")
+    ev = folder.read_json(folder.eval)
+    return [{**{k: ev["mean"][k] for k in _POWER_MEANS},
+             **{k: ev.get(k) for k in _POWER_SUMMARY}, "episodes": ev["episodes"]}]
 
 
 def power_table_markdown(runs: dict[str, str]) -> str:

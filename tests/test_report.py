@@ -80,6 +80,31 @@ def test_a_one_seed_grid_shows_its_means_without_a_spread(tmp_path):
     assert "±" not in row and "| 2.0 |" in row and "| 1.5 |" in row and "1/10" in row
 
 
+def test_folders_of_one_config_pool_into_one_row_over_their_seeds(tmp_path):
+    """LABEL=DIR,DIR,...: one-seed runs trained apart (single or one-point grids) give one
+    row, mean ± std over the seeds; folders of another config or a seed twice: one line."""
+    a = single_run(tmp_path / "a", {"seed": 38, "mu1": 0.5}, [300, 100], 2.0)
+    b = grid_folder(tmp_path / "b", {"seed": 39, "mu1": 0.5}, [
+        {"seed": 39, "episode_length": 300.0, "final_lambda": 4.0, "failed_episodes": 3,
+         "last_violation_step": 250}])
+    r = run_row(f"{a},{b}")
+    assert r["seeds"] == 2 and r["over"] == "seeds"
+    assert r["episode_length"] == (250.0, 50.0) and r["final_lambda"] == (3.0, 1.0)
+    assert (r["failed"], r["episodes"], r["last_violation"]) == (4, 12, "250")
+    assert r["overrides"] == {"mu1": 0.5}
+    page = tmp_path / "p.md"
+    page.write_text("<!-- BEGIN results:t -->\n<!-- END results:t -->\n")
+    assert main(["table", str(page), "t", f"pooled={a},{b}"]) == 0
+    assert "| pooled | `mu1=0.5` | 2,998,272 x 2 | 0.5 ± 0.5 | 0.5 ± 0.5 | 250 ± 50 |" \
+        in page.read_text()
+    other = single_run(tmp_path / "c", {"seed": 40, "mu1": 1.5}, [300], 2.0)
+    with pytest.raises(SystemExit, match="not the config of"):
+        run_row(f"{a},{other}")
+    again = single_run(tmp_path / "d", {"seed": 38, "mu1": 0.5}, [300], 2.0)
+    with pytest.raises(SystemExit, match="a seed twice"):
+        run_row(f"{a},{again}")
+
+
 def test_a_grid_of_several_weights_is_refused(tmp_path):
     grid = grid_folder(tmp_path / "g", {}, [{"failed_episodes": 0, "final_lambda": 1.0},
                                             {"failed_episodes": 0, "final_lambda": 1.0,
