@@ -239,7 +239,7 @@ def run_row(run_dir: str) -> dict:
                    episodes=sum(r["episodes"] for r in rows))
         row["recovery"] = pool_recovery([r.get("recovery") for r in rows])
     else:
-        ev = folder.read_json(folder.eval)
+        ev = _eval_json(run_dir)
         row = {k: (ev["mean"].get(k, math.nan), ev["std"].get(k, math.nan))
                for k in EVAL_METRICS}
         row["final_lambda"] = (read_metrics(run_dir)[-1]["lambda"], 0.0)
@@ -276,12 +276,21 @@ def _seed_rows(run_dir: str) -> list[dict]:
             raise SystemExit(f"error: {run_dir}: a grid of several weight triples; "
                              "use `report PAGE.md NAME RUN_DIR` for its table")
         return rows
-    ev = folder.read_json(folder.eval)
+    ev = _eval_json(run_dir)
     return [{**ev["mean"], "seed": load_config(run_dir).seed,
              "final_lambda": read_metrics(run_dir)[-1]["lambda"],
              "last_violation_step": ev.get("last_violation_step", "n/a"),
              "failed_episodes": ev["episodes"] - ev["full_length_episodes"],
              "episodes": ev["episodes"], "recovery": ev.get("recovery")}]
+
+
+def _eval_json(run_dir: str) -> dict:
+    """A single run's eval.json; a folder without one (and no grid points): one line."""
+    folder = RunFolder(run_dir)
+    if not os.path.exists(folder.eval):
+        raise SystemExit(f"error: {run_dir}: no eval.json and no grid points yet (a run "
+                         "still training, or one killed before its evaluation)")
+    return folder.read_json(folder.eval)
 
 
 def _latest(steps: list) -> str:
@@ -438,10 +447,7 @@ def _power_seeds(run_dir: str) -> list[dict]:
     if os.path.exists(folder.grid_points):
         return [{**{k: r[k] for k in _POWER_MEANS}, **{k: r.get(k) for k in _POWER_SUMMARY},
                  "episodes": r["episodes"]} for r in folder.read_point_rows()]
-    if not os.path.exists(folder.eval):
-        raise SystemExit(f"error: {run_dir}: no eval.json and no grid points yet (a run "
-                         "still training, or one killed before its evaluation)")
-    ev = folder.read_json(folder.eval)
+    ev = _eval_json(run_dir)
     return [{**{k: ev["mean"][k] for k in _POWER_MEANS},
              **{k: ev.get(k) for k in _POWER_SUMMARY}, "episodes": ev["episodes"]}]
 
