@@ -226,10 +226,7 @@ def run_row(run_dir: str) -> dict:
     metrics = (*EVAL_METRICS, "final_lambda")
     folder = RunFolder(dirs[0])
     if len(dirs) > 1 or os.path.exists(folder.grid_points):
-        rows = [r for d in dirs for r in _seed_rows(d)]
-        seeds = [r["seed"] for r in rows]
-        if len(set(seeds)) != len(seeds):
-            raise SystemExit(f"error: {run_dir}: a seed twice among the folders ({seeds})")
+        rows = _distinct_seeds(run_dir, [r for d in dirs for r in _seed_rows(d)])
         vals = {k: [r.get(k, math.nan) for r in rows] for k in metrics}
         row = {k: ((math.nan, math.nan) if any(map(math.isnan, v))  # not recorded then
                    else (statistics.fmean(v), statistics.pstdev(v))) for k, v in vals.items()}
@@ -264,6 +261,15 @@ def _pooled_config(dirs: list[str]):
                              f"steps against {sig[0][0]}, {sig[0][1]:,}); only seeds may "
                              "differ between folders pooled into one row")
     return cfgs[0]
+
+
+def _distinct_seeds(run_dir: str, rows: list[dict]) -> list[dict]:
+    """Pooled per-seed rows, each training seed once (a folder given twice, or two folders
+    of one seed, would count it twice): one line otherwise. One folder: its rows as they are."""
+    seeds = [r.get("seed") for r in rows]
+    if "," in run_dir and len(set(seeds)) != len(seeds):
+        raise SystemExit(f"error: {run_dir}: a seed twice among the folders ({seeds})")
+    return rows
 
 
 def _seed_rows(run_dir: str) -> list[dict]:
@@ -423,7 +429,7 @@ def power_row(run_dir: str) -> dict:
     pooled, as in ``run_row``."""
     dirs = run_dir.split(",")
     _pooled_config(dirs)  # a missing or corrupt folder: one ConfigError line
-    seeds = [s for d in dirs for s in _power_seeds(d)]
+    seeds = _distinct_seeds(run_dir, [s for d in dirs for s in _power_seeds(d)])
     if any(r["power_ratio"] is None for r in seeds):
         raise SystemExit(f"error: {run_dir}: evaluated before the downlink audit; "
                          f"re-run `python -m jaxcsdac.evaluate run_dir={run_dir}`")
@@ -446,10 +452,12 @@ def _power_seeds(run_dir: str) -> list[dict]:
     folder = RunFolder(run_dir)
     if os.path.exists(folder.grid_points):
         return [{**{k: r[k] for k in _POWER_MEANS}, **{k: r.get(k) for k in _POWER_SUMMARY},
-                 "episodes": r["episodes"]} for r in folder.read_point_rows()]
+                 "episodes": r["episodes"], "seed": r.get("seed")}
+                for r in folder.read_point_rows()]
     ev = _eval_json(run_dir)
     return [{**{k: ev["mean"][k] for k in _POWER_MEANS},
-             **{k: ev.get(k) for k in _POWER_SUMMARY}, "episodes": ev["episodes"]}]
+             **{k: ev.get(k) for k in _POWER_SUMMARY}, "episodes": ev["episodes"],
+             "seed": load_config(run_dir).seed}]
 
 
 def power_table_markdown(runs: dict[str, str]) -> str:

@@ -103,6 +103,10 @@ def test_folders_of_one_config_pool_into_one_row_over_their_seeds(tmp_path):
     again = single_run(tmp_path / "d", {"seed": 38, "mu1": 0.5}, [300], 2.0)
     with pytest.raises(SystemExit, match="a seed twice"):
         run_row(f"{a},{again}")
+    from jaxcsdac.report import power_row
+
+    with pytest.raises(SystemExit, match="a seed twice"):  # the downlink table alike
+        power_row(f"{a},{again}")
     (tmp_path / "d" / "eval.json").unlink()  # trained, never evaluated
     with pytest.raises(SystemExit, match="no eval.json"):
         run_row(str(tmp_path / "d"))
