@@ -15,11 +15,11 @@ step divided by dt = n_frames * timestep).
 MJX runs in float32 unless ``jax_enable_x64`` is set; every output of ``step`` is float32.
 
 Two physics engines step the same model (``physics``): ``mjx`` (default), MJX inside the XLA
-program; ``native``, MuJoCo's C engine (``mujoco.mj_step``) on ``native_threads`` host
-threads, called from the program through ``jax.pure_callback`` (a vmapped batch is one
-callback over the whole batch). The native state is a ``NativeData`` (qpos, qvel,
-qacc_warmstart, the torso's xpos, ctrl) stored in float32 between control steps; inside a
-control step MuJoCo runs in float64.
+program; ``native``, MuJoCo's C engine (``mj_step`` through ``mujoco.rollout``) on
+``native_threads`` host threads, called from the program through ``jax.pure_callback`` (a
+vmapped batch is one callback over the whole batch). The native state is a ``NativeData``
+(qpos, qvel, qacc_warmstart, the torso's xpos, ctrl) stored in float32 between control
+steps; inside a control step MuJoCo runs in float64.
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -95,59 +94,76 @@ class NativeData:
 
 class NativeEngine:
     """MuJoCo's C engine on a batch: ``step(qpos, qvel, warm, ctrl)`` runs ``n_frames``
-    ``mj_step`` per env (float64 inside) on a pool of host threads, one ``MjData`` each
-    (``mj_step`` releases the GIL). Used through ``jax.pure_callback``."""
+    ``mj_step`` per env (float64 inside) as one ``mujoco.rollout`` call over the batch, on
+    its C++ thread pool (``threads`` threads; 1: the calling thread). Used through
+    ``jax.pure_callback``.
+
+    The rollout returns each physics step's qpos and qvel but not the solver's warm start
+    or the torso's xpos, which ``mj_step`` leaves in ``MjData``; both follow from the last
+    two states. The forward Euler step without implicit damping is ``qacc_warmstart =
+    qacc``, ``qvel' = qvel + h qacc`` (``mj_advance``), so the warm start is (qvel' - qvel) /
+    h; and the torso's xpos after ``mj_step`` is that of the state before the last physics
+    step, whose free joint puts it at qpos[:3] (``mj_kinematics``). Equal, after the float32
+    rounding of the carried state, to a loop of ``mj_step`` (tests/envs/test_ant_native.py).
+    """
 
     def __init__(self, model: mujoco.MjModel, n_frames: int, threads: int = 0):
+        torso_joint = model.body_jntadr[_TORSO]
+        if (model.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER
+                or not (model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+                        or not model.dof_damping.any())):
+            raise ValueError("NativeEngine: the warm start is recovered from qvel only under "
+                             "Euler integration without implicit damping")
+        if (model.jnt_type[torso_joint] != mujoco.mjtJoint.mjJNT_FREE
+                or model.jnt_qposadr[torso_joint] != 0):
+            raise ValueError("NativeEngine: the torso's xpos is read from a free joint at qpos[:3]")
         self.model, self.n_frames = model, n_frames
         self.threads = max(1, threads or os.cpu_count() or 1)
-        self._local = threading.local()
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._pool = None  # made on the first step: a thread pool does not survive a fork
+        # one rollout at a time: its pool spans the threads, and its MjData are shared (two
+        # devices' callbacks may call at once)
+        self._lock = threading.Lock()
+        state = mujoco.mjtState
+        self._full = state.mjSTATE_FULLPHYSICS.value
+        self._nstate = mujoco.mj_stateSize(model, self._full)
+        # offsets in the rollout's state vector (mjtState order: time, qpos, qvel, ...)
+        self._qpos = mujoco.mj_stateSize(model, state.mjSTATE_TIME.value)
+        self._qvel = self._qpos + model.nq
 
-    def _data(self) -> mujoco.MjData:
-        d = getattr(self._local, "data", None)
-        if d is None:
-            d = self._local.data = mujoco.MjData(self.model)
-        return d
+    def _rollout(self):
+        if self._pool is None:
+            from mujoco import rollout
 
-    # one env's state in and out as MuJoCo's own state vectors (mj_setState/mj_getState:
-    # one binding call each way instead of one per field, which hold the GIL)
-    _STATE_IN = (mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS
-                 | mujoco.mjtState.mjSTATE_QVEL | mujoco.mjtState.mjSTATE_WARMSTART
-                 | mujoco.mjtState.mjSTATE_CTRL)
-    _STATE_OUT = (mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL
-                  | mujoco.mjtState.mjSTATE_WARMSTART)
-
-    def _run(self, lo, hi, state, out, torso):
-        d, n, m = self._data(), self.n_frames, self.model
-        for i in range(lo, hi):
-            mujoco.mj_setState(m, d, state[i], self._STATE_IN)
-            mujoco.mj_step(m, d, n)
-            mujoco.mj_getState(m, d, out[i], self._STATE_OUT)
-            torso[i] = d.xpos[_TORSO]
+            nthread = self.threads if self.threads > 1 else 0  # 0: on the calling thread
+            self._pool = (rollout.Rollout(nthread=nthread),
+                          [mujoco.MjData(self.model) for _ in range(self.threads)])
+        return self._pool
 
     def step(self, qpos, qvel, warm, ctrl):
         """(..., nq), (..., nv), (..., nv), (..., nu) float32 -> qpos, qvel, warm, the
         torso's xpos (..., 3), float32."""
         lead = qpos.shape[:-1]
-        nq, nv = self.model.nq, self.model.nv
-        parts = [np.asarray(x).reshape(-1, x.shape[-1]) for x in (qpos, qvel, warm, ctrl)]
-        b = parts[0].shape[0]
-        # the state vector's order is mjtState's: time, qpos, qvel, warm start, ctrl
-        state = np.concatenate([np.zeros((b, 1))] + parts, -1, dtype=np.float64)
-        out, torso = np.empty((b, nq + 2 * nv)), np.empty((b, 3))
-        if self._pool is None or b < 2:
-            self._run(0, b, state, out, torso)
-        else:
-            k = min(self.threads, b)
-            bounds = [(b * j // k, b * (j + 1) // k) for j in range(k)]
-            for f in [self._pool.submit(self._run, lo, hi, state, out, torso)
-                      for lo, hi in bounds]:
-                f.result()
-        out = out.astype(np.float32)
-        return (out[:, :nq].reshape(lead + (nq,)), out[:, nq:nq + nv].reshape(lead + (nv,)),
-                out[:, nq + nv:].reshape(lead + (nv,)),
-                torso.astype(np.float32).reshape(lead + (3,)))
+        m, n = self.model, self.n_frames
+        nq, nv = m.nq, m.nv
+        qpos, qvel, warm, ctrl = (np.asarray(x, np.float64).reshape(-1, x.shape[-1])
+                                  for x in (qpos, qvel, warm, ctrl))
+        b = qpos.shape[0]
+        state0 = np.zeros((b, self._nstate))
+        state0[:, self._qpos:self._qpos + nq] = qpos
+        state0[:, self._qvel:self._qvel + nv] = qvel
+        with self._lock:
+            pool, datas = self._rollout()
+            states, _ = pool.rollout(m, datas, state0, np.repeat(ctrl[:, None], n, 1),
+                                     nstep=n, initial_warmstart=warm)
+        # (b, n + 1, nstate): the state before the step, then after each physics step
+        states = np.concatenate([state0[:, None], states], 1)
+        q1 = states[:, -1, self._qpos:self._qpos + nq]
+        v0, v1 = (states[:, k, self._qvel:self._qvel + nv] for k in (-2, -1))
+        warm1 = (v1 - v0) / m.opt.timestep
+        xpos = states[:, -2, self._qpos:self._qpos + 3]
+        f32 = np.float32
+        return (q1.astype(f32).reshape(lead + (nq,)), v1.astype(f32).reshape(lead + (nv,)),
+                warm1.astype(f32).reshape(lead + (nv,)), xpos.astype(f32).reshape(lead + (3,)))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

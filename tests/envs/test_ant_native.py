@@ -92,6 +92,76 @@ def test_native_equals_mj_step_loop():
 
 
 @pytest.mark.timeout(300)
+def test_batched_rollout_equals_mj_step_per_env():
+    """On 2 threads, over a batch and 60 control steps with contacts (random inputs), the
+    engine's one ``mujoco.rollout`` call equals ``n_frames`` mj_step per env, the warm start
+    and the torso's xpos read from MjData, all rounded to float32 between steps."""
+    from jaxcsdac.envs.ant import NativeEngine, ant_init_qpos, load_ant_model
+
+    model = load_ant_model()
+    engine = NativeEngine(model, n_frames=5, threads=2)
+    rng = np.random.default_rng(3)
+    b, f32 = 16, np.float32
+    qpos = (ant_init_qpos(model) + rng.uniform(-0.1, 0.1, (b, model.nq))).astype(f32)
+    qvel = rng.normal(0.0, 0.1, (b, model.nv)).astype(f32)
+    warm = np.zeros((b, model.nv), f32)
+    ref = [qpos.copy(), qvel.copy(), warm.copy()]
+    d = mujoco.MjData(model)
+    contacts = 0
+    for _ in range(60):
+        ctrl = rng.uniform(-1, 1, (b, model.nu)).astype(f32)
+        qpos, qvel, warm, xpos = engine.step(qpos, qvel, warm, ctrl)
+        ref_xpos = np.empty((b, 3), f32)
+        for i in range(b):
+            d.qpos[:], d.qvel[:], d.qacc_warmstart[:], d.ctrl[:] = (x[i] for x in (*ref, ctrl))
+            mujoco.mj_step(model, d, 5)
+            for x, y in zip(ref, (d.qpos, d.qvel, d.qacc_warmstart), strict=True):
+                x[i] = y
+            ref_xpos[i] = d.xpos[1]
+            contacts += d.ncon
+        for x, y in zip((qpos, qvel, warm, xpos), (*ref, ref_xpos), strict=True):
+            np.testing.assert_array_equal(x, y)
+    assert contacts > 0  # the feet touch the floor
+
+
+@pytest.mark.timeout(120)
+def test_callers_on_several_threads_get_their_own_results():
+    """Two devices' callbacks may call the engine at once (pmap): each gets its batch's
+    result, as if called alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from jaxcsdac.envs.ant import NativeEngine, ant_init_qpos, load_ant_model
+
+    model = load_ant_model()
+    engine = NativeEngine(model, n_frames=5, threads=2)
+    rng = np.random.default_rng(4)
+    f32 = np.float32
+    batches = []
+    for _ in range(4):
+        qpos = (ant_init_qpos(model) + rng.uniform(-0.1, 0.1, (32, model.nq))).astype(f32)
+        batches.append((qpos, rng.normal(0.0, 0.1, (32, model.nv)).astype(f32),
+                        np.zeros((32, model.nv), f32),
+                        rng.uniform(-1, 1, (32, model.nu)).astype(f32)))
+    alone = [engine.step(*b) for b in batches]
+    with ThreadPoolExecutor(4) as pool:
+        for _ in range(5):
+            together = list(pool.map(lambda b: engine.step(*b), batches))
+            for x, y in zip(alone, together, strict=True):
+                for a, b in zip(x, y, strict=True):
+                    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.timeout(60)
+def test_native_engine_refuses_a_model_it_cannot_read():
+    from jaxcsdac.envs.ant import NativeEngine, load_ant_model
+
+    model = load_ant_model()
+    model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    with pytest.raises(ValueError, match="warm start"):
+        NativeEngine(model, n_frames=5)
+
+
+@pytest.mark.timeout(300)
 def test_vmapped_batch_is_one_callback():
     ant = Ant(AntConfig(physics="native", native_threads=2))
     calls = []
