@@ -34,6 +34,7 @@ import mujoco
 import numpy as np
 from etils import epath
 from flax import struct
+from mujoco import rollout
 
 from jaxcsdac.config import ConfigError
 from jaxcsdac.envs.ant_config import SOLVERS, AntConfig
@@ -132,8 +133,6 @@ class NativeEngine:
 
     def _rollout(self):
         if self._pool is None:
-            from mujoco import rollout
-
             nthread = self.threads if self.threads > 1 else 0  # 0: on the calling thread
             self._pool = (rollout.Rollout(nthread=nthread),
                           [mujoco.MjData(self.model) for _ in range(self.threads)])
