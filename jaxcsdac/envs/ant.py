@@ -125,8 +125,7 @@ class NativeEngine:
         # devices' callbacks may call at once)
         self._lock = threading.Lock()
         state = mujoco.mjtState
-        self._full = state.mjSTATE_FULLPHYSICS.value
-        self._nstate = mujoco.mj_stateSize(model, self._full)
+        self._nstate = mujoco.mj_stateSize(model, state.mjSTATE_FULLPHYSICS.value)
         # offsets in the rollout's state vector (mjtState order: time, qpos, qvel, ...)
         self._qpos = mujoco.mj_stateSize(model, state.mjSTATE_TIME.value)
         self._qvel = self._qpos + model.nq
@@ -154,12 +153,13 @@ class NativeEngine:
             pool, datas = self._rollout()
             states, _ = pool.rollout(m, datas, state0, np.repeat(ctrl[:, None], n, 1),
                                      nstep=n, initial_warmstart=warm)
-        # (b, n + 1, nstate): the state before the step, then after each physics step
-        states = np.concatenate([state0[:, None], states], 1)
-        q1 = states[:, -1, self._qpos:self._qpos + nq]
-        v0, v1 = (states[:, k, self._qvel:self._qvel + nv] for k in (-2, -1))
+        # (b, n, nstate): the state after each physics step; before the last one, the
+        # state in (n = 1) or the second to last out
+        last, before = states[:, -1], (states[:, -2] if n > 1 else state0)
+        q1 = last[:, self._qpos:self._qpos + nq]
+        v0, v1 = (x[:, self._qvel:self._qvel + nv] for x in (before, last))
         warm1 = (v1 - v0) / m.opt.timestep
-        xpos = states[:, -2, self._qpos:self._qpos + 3]
+        xpos = before[:, self._qpos:self._qpos + 3]
         f32 = np.float32
         return (q1.astype(f32).reshape(lead + (nq,)), v1.astype(f32).reshape(lead + (nv,)),
                 warm1.astype(f32).reshape(lead + (nv,)), xpos.astype(f32).reshape(lead + (3,)))

@@ -16,9 +16,23 @@ import numpy as np
 import pytest
 
 from jaxcsdac.config import ConfigError
-from jaxcsdac.envs.ant import Ant, AntConfig, NativeData
+from jaxcsdac.envs.ant import (
+    Ant,
+    AntConfig,
+    NativeData,
+    NativeEngine,
+    ant_init_qpos,
+    load_ant_model,
+)
 
 HORIZON = 10
+
+
+def _random_batch(model, rng, b: int):
+    """float32 qpos near the initial pose, small qvel, a zero warm start: (b, .) each."""
+    qpos = ant_init_qpos(model) + rng.uniform(-0.1, 0.1, (b, model.nq))
+    qvel = rng.normal(0.0, 0.1, (b, model.nv))
+    return qpos.astype(np.float32), qvel.astype(np.float32), np.zeros((b, model.nv), np.float32)
 
 
 def _controls(seed: int) -> jax.Array:
@@ -96,15 +110,11 @@ def test_batched_rollout_equals_mj_step_per_env():
     """On 2 threads, over a batch and 60 control steps with contacts (random inputs), the
     engine's one ``mujoco.rollout`` call equals ``n_frames`` mj_step per env, the warm start
     and the torso's xpos read from MjData, all rounded to float32 between steps."""
-    from jaxcsdac.envs.ant import NativeEngine, ant_init_qpos, load_ant_model
-
     model = load_ant_model()
     engine = NativeEngine(model, n_frames=5, threads=2)
     rng = np.random.default_rng(3)
     b, f32 = 16, np.float32
-    qpos = (ant_init_qpos(model) + rng.uniform(-0.1, 0.1, (b, model.nq))).astype(f32)
-    qvel = rng.normal(0.0, 0.1, (b, model.nv)).astype(f32)
-    warm = np.zeros((b, model.nv), f32)
+    qpos, qvel, warm = _random_batch(model, rng, b)
     ref = [qpos.copy(), qvel.copy(), warm.copy()]
     d = mujoco.MjData(model)
     contacts = 0
@@ -130,18 +140,11 @@ def test_callers_on_several_threads_get_their_own_results():
     result, as if called alone."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from jaxcsdac.envs.ant import NativeEngine, ant_init_qpos, load_ant_model
-
     model = load_ant_model()
     engine = NativeEngine(model, n_frames=5, threads=2)
     rng = np.random.default_rng(4)
-    f32 = np.float32
-    batches = []
-    for _ in range(4):
-        qpos = (ant_init_qpos(model) + rng.uniform(-0.1, 0.1, (32, model.nq))).astype(f32)
-        batches.append((qpos, rng.normal(0.0, 0.1, (32, model.nv)).astype(f32),
-                        np.zeros((32, model.nv), f32),
-                        rng.uniform(-1, 1, (32, model.nu)).astype(f32)))
+    batches = [(*_random_batch(model, rng, 32),
+                rng.uniform(-1, 1, (32, model.nu)).astype(np.float32)) for _ in range(4)]
     alone = [engine.step(*b) for b in batches]
     with ThreadPoolExecutor(4) as pool:
         for _ in range(5):
@@ -153,8 +156,6 @@ def test_callers_on_several_threads_get_their_own_results():
 
 @pytest.mark.timeout(60)
 def test_native_engine_refuses_a_model_it_cannot_read():
-    from jaxcsdac.envs.ant import NativeEngine, load_ant_model
-
     model = load_ant_model()
     model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
     with pytest.raises(ValueError, match="warm start"):
