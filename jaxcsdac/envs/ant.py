@@ -16,8 +16,9 @@ MJX runs in float32 unless ``jax_enable_x64`` is set; every output of ``step`` i
 
 Two physics engines step the same model (``physics``): ``mjx`` (default), MJX inside the XLA
 program; ``native``, MuJoCo's C engine (``mj_step`` through ``mujoco.rollout``) on
-``native_threads`` host threads, called from the program through ``jax.pure_callback`` (a
-vmapped batch is one callback over the whole batch). The native state is a ``NativeData``
+``native_threads`` host threads, called from the program as a host callback (``host_call``:
+``jax.pure_callback``'s lowering without its per-call conversions; a vmapped batch is one
+call over the whole batch). The native state is a ``NativeData``
 (qpos, qvel, qacc_warmstart, the torso's xpos, ctrl) stored in float32 between control
 steps; inside a control step MuJoCo runs in float64.
 """
@@ -38,6 +39,7 @@ from mujoco import rollout
 
 from jaxcsdac.config import ConfigError
 from jaxcsdac.envs.ant_config import SOLVERS, AntConfig
+from jaxcsdac.envs.host_call import host_call
 from jaxcsdac.envs.mjx_import import quiet_mjx_import
 from jaxcsdac.envs.plant import PlantStep
 
@@ -93,11 +95,25 @@ class NativeData:
     ctrl: jax.Array
 
 
+@dataclasses.dataclass
+class _RolloutBuffers:
+    """The arrays of one batch size's ``mujoco.rollout`` call (float64): the model list, the
+    state in (b, nstate), the warm start in (b, nv), the held control (b, n, nu), the
+    states out (b, n, nstate) and the sensor data out (b, n, nsensordata)."""
+
+    models: list
+    state0: np.ndarray
+    warm: np.ndarray
+    control: np.ndarray
+    states: np.ndarray
+    sensordata: np.ndarray
+
+
 class NativeEngine:
     """MuJoCo's C engine on a batch: ``step(qpos, qvel, warm, ctrl)`` runs ``n_frames``
     ``mj_step`` per env (float64 inside) as one ``mujoco.rollout`` call over the batch, on
-    its C++ thread pool (``threads`` threads; 1: the calling thread). Used through
-    ``jax.pure_callback``.
+    its C++ thread pool (``threads`` threads; 1: the calling thread). Called from the
+    program through ``host_call``.
 
     The rollout returns each physics step's qpos and qvel but not the solver's warm start
     or the torso's xpos, which ``mj_step`` leaves in ``MjData``; both follow from the last
@@ -121,9 +137,10 @@ class NativeEngine:
         self.model, self.n_frames = model, n_frames
         self.threads = max(1, threads or os.cpu_count() or 1)
         self._pool = None  # made on the first step: a thread pool does not survive a fork
-        # one rollout at a time: its pool spans the threads, and its MjData are shared (two
-        # devices' callbacks may call at once)
+        # one rollout at a time: its pool spans the threads, and its MjData and the
+        # buffers below are shared (two devices' callbacks may call at once)
         self._lock = threading.Lock()
+        self._buffers: dict[int, _RolloutBuffers] = {}  # by batch size
         state = mujoco.mjtState
         self._nstate = mujoco.mj_stateSize(model, state.mjSTATE_FULLPHYSICS.value)
         # offsets in the rollout's state vector (mjtState order: time, qpos, qvel, ...)
@@ -137,32 +154,50 @@ class NativeEngine:
                           [mujoco.MjData(self.model) for _ in range(self.threads)])
         return self._pool
 
+    def _buffers_for(self, b: int) -> _RolloutBuffers:
+        """The rollout's arrays for a batch of ``b``, made once: the call is then made
+        with ``skip_checks`` (no shape inference, tiling or output allocation per call)."""
+        if b not in self._buffers:
+            m, n = self.model, self.n_frames
+            self._buffers[b] = _RolloutBuffers(
+                models=[m] * b, state0=np.zeros((b, self._nstate)),
+                warm=np.zeros((b, m.nv)), control=np.zeros((b, n, m.nu)),
+                states=np.zeros((b, n, self._nstate)), sensordata=np.zeros((b, n, m.nsensordata)))
+        return self._buffers[b]
+
     def step(self, qpos, qvel, warm, ctrl):
         """(..., nq), (..., nv), (..., nv), (..., nu) float32 -> qpos, qvel, warm, the
         torso's xpos (..., 3), float32."""
         lead = qpos.shape[:-1]
         m, n = self.model, self.n_frames
         nq, nv = m.nq, m.nv
-        qpos, qvel, warm, ctrl = (np.asarray(x, np.float64).reshape(-1, x.shape[-1])
+        qpos, qvel, warm, ctrl = (np.asarray(x).reshape(-1, x.shape[-1])
                                   for x in (qpos, qvel, warm, ctrl))
         b = qpos.shape[0]
-        state0 = np.zeros((b, self._nstate))
-        state0[:, self._qpos:self._qpos + nq] = qpos
-        state0[:, self._qvel:self._qvel + nv] = qvel
+        f32 = np.float32
         with self._lock:
             pool, datas = self._rollout()
-            states, _ = pool.rollout(m, datas, state0, np.repeat(ctrl[:, None], n, 1),
-                                     nstep=n, initial_warmstart=warm)
-        # (b, n, nstate): the state after each physics step; before the last one, the
-        # state in (n = 1) or the second to last out
-        last, before = states[:, -1], (states[:, -2] if n > 1 else state0)
-        q1 = last[:, self._qpos:self._qpos + nq]
-        v0, v1 = (x[:, self._qvel:self._qvel + nv] for x in (before, last))
-        warm1 = (v1 - v0) / m.opt.timestep
-        xpos = before[:, self._qpos:self._qpos + 3]
-        f32 = np.float32
-        return (q1.astype(f32).reshape(lead + (nq,)), v1.astype(f32).reshape(lead + (nv,)),
-                warm1.astype(f32).reshape(lead + (nv,)), xpos.astype(f32).reshape(lead + (3,)))
+            buf = self._buffers_for(b)
+            # the state in: time 0, qpos, qvel (the rest of the full physics state is 0)
+            buf.state0[:, self._qpos:self._qpos + nq] = qpos
+            buf.state0[:, self._qvel:self._qvel + nv] = qvel
+            buf.warm[:] = warm
+            buf.control[:] = ctrl[:, None]  # held for the n physics steps
+            pool.rollout(buf.models, datas, buf.state0, buf.control, skip_checks=True,
+                         nstep=n, initial_warmstart=buf.warm, state=buf.states,
+                         sensordata=buf.sensordata, chunk_size=None)
+            # (b, n, nstate): the state after each physics step; before the last one, the
+            # state in (n = 1) or the second to last out. Read before the lock is released
+            # (the buffers are the next call's).
+            last, before = buf.states[:, -1], (buf.states[:, -2] if n > 1 else buf.state0)
+            q1 = last[:, self._qpos:self._qpos + nq]
+            v0, v1 = (x[:, self._qvel:self._qvel + nv] for x in (before, last))
+            warm1 = (v1 - v0) / m.opt.timestep
+            xpos = before[:, self._qpos:self._qpos + 3]
+            return (q1.astype(f32).reshape(lead + (nq,)),
+                    v1.astype(f32).reshape(lead + (nv,)),
+                    warm1.astype(f32).reshape(lead + (nv,)),
+                    xpos.astype(f32).reshape(lead + (3,)))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -246,16 +281,15 @@ class Ant:
         return data, self.obs(data)
 
     def _native_step(self, data: NativeData, u: jax.Array) -> NativeData:
-        """n_frames ``mj_step`` in MuJoCo's C engine, through ``jax.pure_callback``; under
-        vmap the whole batch is one callback (``vmap_method="broadcast_all"``)."""
+        """n_frames ``mj_step`` in MuJoCo's C engine, through ``host_call`` (a host callback
+        handed numpy arrays); under vmap the whole batch is one call."""
         f32 = jnp.float32
         shapes = (jax.ShapeDtypeStruct(data.qpos.shape, f32),
                   jax.ShapeDtypeStruct(data.qvel.shape, f32),
                   jax.ShapeDtypeStruct(data.qvel.shape, f32),
                   jax.ShapeDtypeStruct((3,), f32))
-        qpos, qvel, warm, xpos = jax.pure_callback(
-            self.native.step, shapes, data.qpos, data.qvel, data.qacc_warmstart, u,
-            vmap_method="broadcast_all")
+        qpos, qvel, warm, xpos = host_call(self.native.step, shapes, data.qpos, data.qvel,
+                                           data.qacc_warmstart, u)
         return NativeData(qpos=qpos, qvel=qvel, qacc_warmstart=warm, xpos=xpos, ctrl=u)
 
     def step(self, data: mjx.Data, u: jax.Array) -> PlantStep:

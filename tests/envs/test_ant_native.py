@@ -1,4 +1,4 @@
-"""The native-physics Ant (``physics=native``: MuJoCo's C engine through ``jax.pure_callback``)
+"""The native-physics Ant (``physics=native``: MuJoCo's C engine through a host callback)
 against MJX and against a plain ``mj_step`` loop.
 
 Tolerances against MJX are test_ant.py's (MJX vs native MuJoCo, 10 control steps): the
