@@ -1,6 +1,12 @@
 """host_call against jax.pure_callback(vmap_method="broadcast_all"), the call it stands in
 for: the same results under jit, vmap (batch axes anywhere, unbatched operands), nested
-vmap and scan; the function sees numpy arrays; a wrong result is refused."""
+vmap, scan and a pmap over 2 host devices; the function sees numpy arrays; a wrong result
+is refused."""
+
+import os
+import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -9,6 +15,7 @@ import pytest
 
 from jaxcsdac.envs.host_call import host_call
 
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 SEEN = []
 
 
@@ -93,3 +100,28 @@ def test_a_result_of_the_wrong_shape_is_refused(data):
     wrong = (jax.ShapeDtypeStruct((4,), jnp.float32), jax.ShapeDtypeStruct((), jnp.float32))
     with pytest.raises(Exception, match="shape"):
         jax.block_until_ready(jax.jit(lambda a, b: host_call(affine, wrong, a, b))(x, w))
+
+
+PMAP_CHECK = """
+import jax, jax.numpy as jnp, numpy as np
+from tests.envs.test_host_call import with_host_call
+assert jax.device_count() == 2
+x = jax.random.normal(jax.random.PRNGKey(0), (2, 4, 3))
+w = jnp.arange(3.0)
+per_device = jax.pmap(jax.vmap(with_host_call, in_axes=(0, None)), in_axes=(0, None))(x, w)
+one = jax.jit(jax.vmap(with_host_call, in_axes=(0, None)))(x.reshape(8, 3), w)
+for a, b in zip(per_device, one):
+    np.testing.assert_array_equal(np.asarray(a).reshape(np.asarray(b).shape), np.asarray(b))
+print("ok")
+"""
+
+
+def test_under_pmap_on_two_host_devices_each_device_calls_for_its_own_batch():
+    """The grid's form on 2 host devices (a pmap of vmapped envs): each device's call
+    returns that device's results, equal to the same rows on one device."""
+    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "")
+                                       + " --xla_force_host_platform_device_count=2").strip()}
+    out = subprocess.run([sys.executable, "-c", PMAP_CHECK], env=env, cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().endswith("ok")
