@@ -259,7 +259,9 @@ def native_rollout(batch: int, steps: int, threads: int, min_s: float) -> dict |
     nstate = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
     rng = np.random.default_rng(0)
     state = np.zeros((batch, nstate))
-    state[:, 1:1 + model.nq] = ant_init_qpos(model) + rng.uniform(-0.1, 0.1, (batch, model.nq))
+    qpos = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)  # mjtState order: time, qpos
+    state[:, qpos:qpos + model.nq] = (ant_init_qpos(model)
+                                      + rng.uniform(-0.1, 0.1, (batch, model.nq)))
     ctrl = rng.uniform(-1, 1, (batch, steps, model.nu))
     datas = [mujoco.MjData(model) for _ in range(threads)]
     out = np.empty((batch, steps, nstate))
