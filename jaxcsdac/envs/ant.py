@@ -185,7 +185,7 @@ class NativeEngine:
             buf.control[:] = ctrl[:, None]  # held for the n physics steps
             pool.rollout(buf.models, datas, buf.state0, buf.control, skip_checks=True,
                          nstep=n, initial_warmstart=buf.warm, state=buf.states,
-                         sensordata=buf.sensordata, chunk_size=None)
+                         sensordata=buf.sensordata)
             # (b, n, nstate): the state after each physics step; before the last one, the
             # state in (n = 1) or the second to last out. Read before the lock is released
             # (the buffers are the next call's).

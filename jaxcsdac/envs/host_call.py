@@ -18,6 +18,7 @@ private API: this module is checked against ``pure_callback`` on the pinned vers
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 
 import jax
@@ -44,10 +45,11 @@ def _abstract_eval(*avals, fn, results):
     return [jax.core.ShapedArray(shape, dtype) for shape, dtype in results]
 
 
+@functools.partial(jax.jit, static_argnames=("fn", "results"))
 def _impl(*args, fn, results):
-    """Outside a compiled program (eager), a plain call."""
-    del results
-    return [jnp.asarray(x) for x in fn(*(np.asarray(a) for a in args))]
+    """Outside a compiled program (eager): compiled as one (once per fn and shapes), so the
+    lowering's check of the results' shapes and dtypes holds here too."""
+    return host_call_p.bind(*args, fn=fn, results=results)
 
 
 def _lowering(ctx, *args, fn, results):

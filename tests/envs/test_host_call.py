@@ -100,6 +100,8 @@ def test_a_result_of_the_wrong_shape_is_refused(data):
     wrong = (jax.ShapeDtypeStruct((4,), jnp.float32), jax.ShapeDtypeStruct((), jnp.float32))
     with pytest.raises(Exception, match="shape"):
         jax.block_until_ready(jax.jit(lambda a, b: host_call(affine, wrong, a, b))(x, w))
+    with pytest.raises(Exception, match="shape"):  # eager: the same check
+        jax.block_until_ready(host_call(affine, wrong, x, w))
 
 
 PMAP_CHECK = """
