@@ -11,8 +11,10 @@ Keys (Hydra-style ``key=value``, lists as ``[a,b]``):
                         (``--xla_force_host_platform_device_count``)
   physics=[mjx,native]  Ant physics engines (``env_config.physics``)
   brax=true             run Brax's PPO reference
-  brax_epochs=7         Brax's epochs (3 training steps each; the median of all but the
-                        first two, compile and re-trace, is its figure)
+  brax_epochs=12        Brax's epochs (3 training steps each; the median of all but the
+                        first two, compile and re-trace, is its figure); CSDAC's training
+                        iteration is timed in a window after each of them but the last,
+                        and the goals against Brax are the median of those paired ratios
   out=benchmarks/results
   readme=null           a docs page: also write its ``throughput`` block
   reuse=[]              device counts whose worker JSON already in OUT is reused, not rerun
@@ -168,12 +170,20 @@ def goals(rows: list[dict], refs: list[dict]) -> list[dict]:
                                    ("native", "csdac_native_train_vs_brax_ppo", 2.0)):
             r = _row(rows, env="ant", physics=phys, level="train", batch=ref["batch"],
                      devices=ref["devices"])
-            if r:
+            pair = ref.get("paired", {}).get(phys)
+            if pair:  # timed between Brax's epochs: the median of the paired ratios
+                ratio, rs = pair["median_ratio"], pair["ratios"]
+                detail = (f"median of {len(rs)} paired windows ({min(rs):.2f}-{max(rs):.2f}); "
+                          f"{pair['median_window_sps']:.0f} / "
+                          f"{pair['median_reference_sps']:.0f} env steps/s")
+            elif r:
                 ratio = r["env_steps_per_s"] / ref["env_steps_per_s"]
-                out.append({"goal": name, "devices": ref["devices"], "batch": ref["batch"],
-                            "value": ratio, "target": f">= {target:g}", "met": ratio >= target,
-                            "detail": f"{r['env_steps_per_s']:.0f} / {ref['env_steps_per_s']:.0f}"
-                                      " env steps/s"})
+                detail = f"{r['env_steps_per_s']:.0f} / {ref['env_steps_per_s']:.0f} env steps/s"
+            else:
+                continue
+            out.append({"goal": name, "devices": ref["devices"], "batch": ref["batch"],
+                        "value": ratio, "target": f">= {target:g}", "met": ratio >= target,
+                        "detail": detail})
     for ref in refs:
         if ref["kind"] != "raw_mjx_step":
             continue
@@ -253,7 +263,12 @@ def markdown(report: dict) -> str:
         f"{_fmt(m['memory_gb'], 0)} GB, {m['system']} ({m['arch']}); CPU backend.", "",
         "Versions: " + ", ".join(f"{k} {val}" for k, val in v.items() if val), "",
         "env steps/s: control steps of one env per second (Ant: 5 physics steps each); physics "
-        "steps/s: MuJoCo steps of one env per second. Medians of interleaved calls.", "",
+        "steps/s: MuJoCo steps of one env per second. Medians of interleaved calls. The "
+        "goals against Brax's PPO are paired: CSDAC's training iteration runs in a window "
+        "after each of Brax's measured epochs but the last, as long as that epoch, and each "
+        "window's rate is set against the mean of the two epochs around it; the goal is the "
+        "median of those ratios (the jaxcsdac table's train rows are the unpaired medians).",
+        "",
         "## Goals", "",
         "| goal | devices | batch | env / physics | measured | target | met | from |",
         "|---|---|---|---|---|---|---|---|",

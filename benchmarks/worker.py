@@ -9,7 +9,9 @@ steps each); ``physics_steps_per_s`` counts MuJoCo steps of one env (Ant only). 
 program is compiled once (``lower().compile()``, the time recorded), called twice to warm
 up, then the programs compared in a ratio are called in interleaved rounds (A, B, C, A, B,
 C, ...) and each one's median call time is kept, so that load from other processes on the
-machine hits the compared variants alike.
+machine hits the compared variants alike. CSDAC's training iteration is also timed between
+Brax's PPO epochs (``paired_windows``): the ratio to Brax is then a paired one, each window
+against the two Brax epochs around it, instead of two figures taken minutes apart.
 """
 
 from __future__ import annotations
@@ -79,6 +81,17 @@ class Program:
         t0 = time.perf_counter()
         jax.block_until_ready(self.compiled(*self.args))
         self.times.append(time.perf_counter() - t0)
+
+    def window(self, seconds: float) -> float:
+        """Calls the program for about ``seconds`` (at least once); its env steps/s over them.
+        Not added to ``times``: a window is timed against a reference, not interleaved."""
+        import jax
+
+        calls, t0 = 0, time.perf_counter()
+        while calls == 0 or time.perf_counter() - t0 < seconds:
+            jax.block_until_ready(self.compiled(*self.args))
+            calls += 1
+        return calls * self.steps / (time.perf_counter() - t0)
 
     def result(self) -> dict:
         med = statistics.median(self.times)
@@ -289,7 +302,19 @@ def check_brax_epochs(epochs) -> int:
     return epochs
 
 
-def brax_ppo(batch: int, epochs_steps: int, epochs: int) -> dict:
+def paired_ratios(reference_sps: list[float], window_sps: list[float]) -> list[float]:
+    """Window i ran after reference epoch i and before epoch i + 1: its rate over the mean
+    of those two epochs' rates (so a drift of the machine during the pair cancels to first
+    order). reference_sps: (W + 1,), window_sps: (W,) -> (W,)."""
+    if len(reference_sps) != len(window_sps) + 1:
+        raise ValueError(f"{len(window_sps)} windows need {len(window_sps) + 1} reference "
+                         f"epochs around them, got {len(reference_sps)}")
+    return [w / (0.5 * (a + b)) for w, a, b in
+            zip(window_sps, reference_sps[:-1], reference_sps[1:], strict=True)]
+
+
+def brax_ppo(batch: int, epochs_steps: int, epochs: int,
+             paired: dict[str, Program] | None = None) -> dict:
     """Brax's own PPO trainer on Brax's MJX Ant, same batch and unroll length as CSDAC.
 
     One training step collects one unroll of ``CONTROL_UNROLL`` steps from ``batch`` envs
@@ -298,6 +323,10 @@ def brax_ppo(batch: int, epochs_steps: int, epochs: int) -> dict:
     includes the compile and the second a re-trace (Brax's pmapped epoch is traced again on
     its second call), so the median of the later epochs' ``training/sps`` (Brax's own
     measure) is reported: one short epoch alone is one sample of a machine whose rates move.
+
+    ``paired`` ({label: CSDAC program}): after each measured epoch but the last, each program
+    runs for one window as long as that epoch (``Program.window``), outside Brax's timed
+    epochs; ``paired_ratios`` sets each window against the epochs before and after it.
     """
     import jax
     from brax import envs
@@ -309,11 +338,17 @@ def brax_ppo(batch: int, epochs_steps: int, epochs: int) -> dict:
     per_step = batch * CONTROL_UNROLL
     sps: list[float] = []
     walltimes: list[float] = []
+    windows: dict[str, list[float]] = {label: [] for label in paired or {}}
 
     def progress(_, metrics):
         if "training/sps" in metrics:
             sps.append(float(metrics["training/sps"]))
             walltimes.append(float(metrics["training/walltime"]))
+            e = len(sps) - 1
+            if paired and BRAX_WARMUP_EPOCHS <= e < epochs - 1:
+                epoch_s = walltimes[-1] - (walltimes[-2] if e else 0.0)
+                for label, prog in paired.items():
+                    windows[label].append(prog.window(epoch_s))
 
     t0 = time.perf_counter()
     ppo.train(environment=env, num_timesteps=epochs * epochs_steps * per_step,
@@ -324,8 +359,16 @@ def brax_ppo(batch: int, epochs_steps: int, epochs: int) -> dict:
     total = time.perf_counter() - t0
     per_epoch = [b - a for a, b in zip([0.0, *walltimes[:-1]], walltimes, strict=True)]
     measured, measured_s = sps[BRAX_WARMUP_EPOCHS:], per_epoch[BRAX_WARMUP_EPOCHS:]
-    return {"env_steps_per_s": statistics.median(measured), "training_steps_per_epoch":
-            epochs_steps, "measured_epochs": len(measured),
+    pairs = {}
+    for label, w in windows.items():
+        if w:
+            ratios = paired_ratios(measured[:len(w) + 1], w)
+            pairs[label] = {"window_sps": w, "ratios": ratios,
+                            "median_ratio": statistics.median(ratios),
+                            "median_window_sps": statistics.median(w),
+                            "median_reference_sps": statistics.median(measured[:len(w) + 1])}
+    return {"env_steps_per_s": statistics.median(measured), "paired": pairs,
+            "training_steps_per_epoch": epochs_steps, "measured_epochs": len(measured),
             "epoch_s": statistics.median(measured_s), "epochs_s": per_epoch, "epochs_sps": sps,
             "compile_s_estimate": per_epoch[0] - statistics.median(measured_s),
             "total_s": total, "devices": jax.device_count(),
@@ -353,7 +396,9 @@ def run_worker(opts: dict) -> dict:
     brax_batches = [int(b) for b in opts.get("brax_batches", batches)]
     # Ant's rollout/train programs compile in minutes: only at these batches
     ant_train_batches = [int(b) for b in opts.get("ant_train_batches", batches)]
+    brax_on = "ant" in envs and bool(opts.get("brax", True))
     results: dict[str, Any] = {"devices": devices, "rows": [], "references": []}
+    paired: dict[int, dict[str, Program]] = {}  # batch -> {physics: train program}
     log = lambda msg: print(f"[devices={devices}] {msg}", file=sys.stderr, flush=True)  # noqa: E731
 
     for env_name in envs:
@@ -391,9 +436,11 @@ def run_worker(opts: dict) -> dict:
                          "level": p.name, "batch": batch, "devices": devices, **p.result()})
                 results["peak_rss_mb"] = _rss_mb()
                 log(", ".join(f"{p.name} {p.result()['env_steps_per_s']:.0f}/s" for p in progs))
+                if env_name == "ant" and brax_on and batch in brax_batches and trainer:
+                    paired.setdefault(batch, {})[phys] = progs[2]  # timed beside Brax's
                 del progs, trainer, raw
 
-    if "ant" in envs and opts.get("brax", True):
+    if brax_on:
         for batch in brax_batches:
             if batch % devices:
                 continue
@@ -402,7 +449,8 @@ def run_worker(opts: dict) -> dict:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     r = brax_ppo(batch, 1 if quick else int(opts.get("brax_steps", 3)),
-                                 3 if quick else int(opts.get("brax_epochs", 7)))
+                                 4 if quick else int(opts.get("brax_epochs", 12)),
+                                 paired.pop(batch, None))
                 results["references"].append({"kind": "brax_ppo", "env": "ant", "batch": batch,
                                               **r})
             except Exception as e:  # noqa: BLE001 - a missing/broken Brax must not sink the run

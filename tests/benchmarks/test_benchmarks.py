@@ -74,6 +74,9 @@ def test_quick_ant_suite(tmp_path):
     assert {("raw_mjx_step", 1), ("brax_ppo", 1), ("native_mj_step", 1),
             ("mujoco_rollout", 1)} <= kinds
     assert not any("error" in r for r in report["references"])
+    brax = next(r for r in report["references"] if r["kind"] == "brax_ppo")
+    assert set(brax["paired"]) == {"mjx", "native"}  # one window, between the two measured epochs
+    assert all(len(p["ratios"]) == 1 and p["ratios"][0] > 0 for p in brax["paired"].values())
     goals = {g["goal"] for g in report["goals"]}
     assert {"csdac_train_vs_brax_ppo", "csdac_native_train_vs_brax_ppo", "fused_env_vs_raw_mjx",
             "train_vs_rollout", "ant_train_compile_s"} <= goals
@@ -93,3 +96,31 @@ def test_brax_epochs_is_accepted_and_kept():
     from benchmarks.run import options
 
     assert options(["brax_epochs=5"])["brax_epochs"] == 5
+
+
+def test_paired_ratios_set_each_window_against_the_epochs_around_it():
+    """A window between two reference epochs is compared with their mean rate, so a machine
+    that slows down linearly during the pair leaves the ratio unchanged."""
+    from benchmarks.worker import paired_ratios
+
+    # the machine slows linearly: reference epochs 100, 90, 80; windows (2x) 190, 170
+    assert paired_ratios([100.0, 90.0, 80.0], [190.0, 170.0]) == pytest.approx([2.0, 2.0])
+    with pytest.raises(ValueError, match="2 windows need 3 reference epochs around them"):
+        paired_ratios([100.0, 90.0], [190.0, 170.0])
+
+
+def test_goals_against_brax_use_the_paired_windows_where_measured():
+    """The paired median decides the goal; the unpaired medians stand only without windows."""
+    from benchmarks.run import goals
+
+    rows = [{"env": "ant", "physics": p, "level": "train", "batch": 128, "devices": 1,
+             "env_steps_per_s": 9000.0, "compile_s": 1.0} for p in ("mjx", "native")]
+    paired = {"native": {"ratios": [1.9, 2.1, 2.2], "median_ratio": 2.1,
+                         "median_window_sps": 10500.0, "median_reference_sps": 5000.0}}
+    refs = [{"kind": "brax_ppo", "batch": 128, "devices": 1, "env_steps_per_s": 4000.0,
+             "paired": paired}]
+    by = {g["goal"]: g for g in goals(rows, refs)}
+    native, mjx = by["csdac_native_train_vs_brax_ppo"], by["csdac_train_vs_brax_ppo"]
+    assert native["value"] == 2.1 and native["met"]
+    assert "median of 3 paired windows (1.90-2.20)" in native["detail"]
+    assert mjx["value"] == pytest.approx(9000.0 / 4000.0) and "paired" not in mjx["detail"]
