@@ -121,7 +121,7 @@ def episode_rollouts(env: ICPSEnv, policy: Policy, key: jax.Array, episodes: int
                      "u_applied": info.u_applied, "beta": info.beta,
                      "delivered": info.delivered, "tx_power": info.tx_power,
                      "total_power": info.total_power, "constraint": info.constraint,
-                     "qos": info.qos, "user_power": check.user_power,
+                     "qos": info.qos, "speed": info.speed, "user_power": check.user_power,
                      "user_need": check.user_need,
                      "distance": state.channel.distance}
             alive = alive * (1.0 - nxt.done)

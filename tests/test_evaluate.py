@@ -42,6 +42,16 @@ def test_last_violation_step_matches_the_trace():
     assert summarize(calm, env.episode_length)["last_violation_step"] is None
 
 
+def test_the_traced_speed_averages_to_the_episodes_mean_speed():
+    """The per-step speed of the trace (its spread within a gait's cycle is what a per-step
+    speed limit constrains) is the one ``mean_speed`` averages over the alive steps."""
+    env = make_env("cartpole")
+    per, trace = run_episodes(env, lambda s, k: env.random_action(k), jax.random.PRNGKey(4), 5, W)
+    v, alive = np.asarray(trace["speed"], np.float64), np.asarray(trace["alive"])
+    assert v.shape == alive.shape and np.abs(v).max() > 0
+    np.testing.assert_allclose((v * alive).sum(1) / alive.sum(1), per["mean_speed"], rtol=1e-5)
+
+
 # --- the UUB recovery test (the paper's Definition 3) ---
 T = 300  # cart-pole's episode length
 
