@@ -10,8 +10,9 @@ program is compiled once (``lower().compile()``, the time recorded), called twic
 up, then the programs compared in a ratio are called in interleaved rounds (A, B, C, A, B,
 C, ...) and each one's median call time is kept, so that load from other processes on the
 machine hits the compared variants alike. CSDAC's training iteration is also timed between
-Brax's PPO epochs (``paired_windows``): the ratio to Brax is then a paired one, each window
-against the two Brax epochs around it, instead of two figures taken minutes apart.
+Brax's PPO epochs (``brax_ppo``'s ``paired`` programs, ``paired_ratios``): the ratio to
+Brax is then a paired one, each window against the two Brax epochs around it, instead of
+two figures taken minutes apart.
 """
 
 from __future__ import annotations
@@ -437,7 +438,8 @@ def run_worker(opts: dict) -> dict:
                 results["peak_rss_mb"] = _rss_mb()
                 log(", ".join(f"{p.name} {p.result()['env_steps_per_s']:.0f}/s" for p in progs))
                 if env_name == "ant" and brax_on and batch in brax_batches and trainer:
-                    paired.setdefault(batch, {})[phys] = progs[2]  # timed beside Brax's
+                    paired.setdefault(batch, {})[phys] = next(  # timed beside Brax's
+                        p for p in progs if p.name == "train")
                 del progs, trainer, raw
 
     if brax_on:
