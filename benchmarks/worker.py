@@ -346,10 +346,9 @@ def brax_ppo(batch: int, epochs_steps: int, epochs: int,
             sps.append(float(metrics["training/sps"]))
             walltimes.append(float(metrics["training/walltime"]))
             e = len(sps) - 1
-            if paired and BRAX_WARMUP_EPOCHS <= e < epochs - 1:
-                epoch_s = walltimes[-1] - (walltimes[-2] if e else 0.0)
+            if paired and BRAX_WARMUP_EPOCHS <= e < epochs - 1:  # e >= 1: a previous epoch
                 for label, prog in paired.items():
-                    windows[label].append(prog.window(epoch_s))
+                    windows[label].append(prog.window(walltimes[-1] - walltimes[-2]))
 
     t0 = time.perf_counter()
     ppo.train(environment=env, num_timesteps=epochs * epochs_steps * per_step,
@@ -363,11 +362,12 @@ def brax_ppo(batch: int, epochs_steps: int, epochs: int,
     pairs = {}
     for label, w in windows.items():
         if w:
-            ratios = paired_ratios(measured[:len(w) + 1], w)
+            around = measured[:len(w) + 1]  # the epochs the windows sat between
+            ratios = paired_ratios(around, w)
             pairs[label] = {"window_sps": w, "ratios": ratios,
                             "median_ratio": statistics.median(ratios),
                             "median_window_sps": statistics.median(w),
-                            "median_reference_sps": statistics.median(measured[:len(w) + 1])}
+                            "median_reference_sps": statistics.median(around)}
     return {"env_steps_per_s": statistics.median(measured), "paired": pairs,
             "training_steps_per_epoch": epochs_steps, "measured_epochs": len(measured),
             "epoch_s": statistics.median(measured_s), "epochs_s": per_epoch, "epochs_sps": sps,
