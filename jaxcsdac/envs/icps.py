@@ -134,6 +134,10 @@ class ICPSConfig:
     # the share of episodes (training resets included) that start displaced outside the
     # bound (the plant's displaced reset; LAC trains from wide initial states)
     displaced_fraction: float = param(0.0, ge=0.0, le=1.0)
+    # reward shaping for a steadier gait: R^0 also pays this weight x (v[k] - v[k-1])^2,
+    # the change of the plant's forward speed between control steps (not on an episode's
+    # first step). Only R^0 changes: the control return, C and the tests' metrics do not.
+    speed_steadiness: float = param(0.0, ge=0.0)
 
     def __post_init__(self):
         check_fields(self)  # the types and the ranges declared above
@@ -318,8 +322,13 @@ class ICPSEnv:
             control_reward=ps.reward, terminated=terminated, truncated=truncated,
             episode_step=t, final_base_obs=obs.base,
         )
+        reward_base = ps.reward - w.mu1 * beta
+        if self.cfg.speed_steadiness > 0.0:
+            # state.info.speed is v[k-1]; t = 0 at a fresh episode, where there is none
+            dv = jnp.where(state.t > 0, ps.speed - state.info.speed, 0.0)
+            reward_base = reward_base - self.cfg.speed_steadiness * jnp.square(dv)
         return nxt.replace(
-            reward_base=ps.reward - w.mu1 * beta,
+            reward_base=reward_base,
             reward_first=ofdma.network_reward(link, w.mu2, w.mu3, params),
             done=done,
             info=info,

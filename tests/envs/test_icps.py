@@ -122,6 +122,28 @@ def test_reward_first_and_info(env, step):
     assert float(s.info.tx_power) == pytest.approx(0.5)
 
 
+def test_speed_steadiness_shapes_only_the_base_reward(env, step):
+    """R^0 pays w (v[k] - v[k-1])^2 from an episode's second step on; the control reward,
+    C and R^1 are those of the unshaped env, step for step."""
+    w = 3.0
+    shaped = make_env("cartpole", speed_steadiness=w)
+    step_shaped = jax.jit(shaped.step)
+    s = env.reset(jax.random.PRNGKey(0), W)
+    t = shaped.reset(jax.random.PRNGKey(0), W)
+    speeds = [0.0]
+    for k, u in enumerate([1.0, 1.0, -1.0, 0.5]):
+        s, t = step(s, action(env, 1, u)), step_shaped(t, action(shaped, 1, u))
+        v = float(t.info.speed)
+        dv = v - speeds[-1] if k > 0 else 0.0  # no v[k-1] on the first step
+        speeds.append(v)
+        assert float(t.info.control_reward) == float(s.info.control_reward)
+        assert float(t.info.constraint) == float(s.info.constraint)
+        assert float(t.reward_first) == float(s.reward_first)
+        assert float(t.reward_base) == pytest.approx(
+            float(s.reward_base) - w * dv * dv, rel=1e-6, abs=1e-7)
+    assert abs(speeds[2] - speeds[1]) > 1e-3  # the penalty was not trivially zero
+
+
 def test_observation_sizes(env):
     s = env.reset(jax.random.PRNGKey(0), W)
     assert s.obs.base.shape == (env.base_obs_size,) == (6,)
