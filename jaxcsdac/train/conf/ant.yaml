@@ -27,3 +27,7 @@ trigger_candidate: true
 held_input: mean
 lambda_signal: violation_rate
 lambda_delay: 0.7
+# pi_L1 and V^L1 evaluate once per sub-carrier (J rows a sample): at (32, 32) they took 40%
+# of the update; one layer of 16 learns a user's power curve of its gain as well and trains
+# the iteration 1.2x faster (benchmarks/NOTES.md)
+power_hidden: [16]
