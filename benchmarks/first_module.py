@@ -10,12 +10,9 @@ time kept (``benchmarks.worker.interleave``), so that other load hits both alike
 
 from __future__ import annotations
 
-import os
-import platform
-import shlex
 import sys
 
-from benchmarks.output import write_results
+from benchmarks.output import run_meta, write_results
 from benchmarks.worker import interleave, rollout_program, train_program, trainer_for
 
 # The paper's first module: what the default departs from (docs/power.md).
@@ -60,12 +57,8 @@ def main(argv: list[str]) -> int:
     if args:
         raise SystemExit(f"error: unknown key {sorted(args)[0]!r}; known: num_envs, rounds, "
                          "min_s, out")
-    import jax
-
     rows = measure(num_envs, rounds, min_s)
-    meta = {"machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
-            "jax": jax.__version__, "num_envs": num_envs,
-            "command": shlex.join(["python", "-m", "benchmarks.first_module", *argv])}
+    meta = run_meta("first_module", argv, num_envs=num_envs)
     md = markdown(rows, meta)
     write_results(out, "first_module", {"meta": meta, "rows": rows}, md)
     return 0

@@ -11,13 +11,10 @@ left for the last chunk (a run of k x length + remainder iterations).
 
 from __future__ import annotations
 
-import os
-import platform
-import shlex
 import sys
 import time
 
-from benchmarks.output import write_results
+from benchmarks.output import parse_keys, run_meta, write_results
 from benchmarks.worker import Program, _strip, interleave, trainer_for
 
 KEYS = ("env", "num_envs", "length", "remainder", "rounds", "min_s", "out")
@@ -73,26 +70,17 @@ def markdown(res: dict, meta: dict) -> str:
 
 
 def main(argv: list[str]) -> int:
-    from jaxcsdac.cli import parse_overrides
-
-    args = parse_overrides(argv)
-    unknown = sorted(set(args) - set(KEYS))
-    if unknown:
-        raise SystemExit(f"error: unknown key {unknown[0]!r}; known: {', '.join(KEYS)}")
+    args = parse_keys(argv, KEYS)
     env = str(args.get("env", "ant"))
     num_envs, length = int(args.get("num_envs", 128)), int(args.get("length", 7))
     remainder = int(args.get("remainder", 3))
     if not 0 < remainder < length:
         raise SystemExit(f"error: remainder must be in 1..{length - 1} (length - 1), "
                          f"got {remainder}")
-    import jax
-
     res = measure(env, num_envs, length, remainder, int(args.get("rounds", 5)),
                   float(args.get("min_s", 10.0)))
-    meta = {"machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
-            "jax": jax.__version__, "env": env, "num_envs": num_envs, "length": length,
-            "remainder": remainder,
-            "command": shlex.join(["python", "-m", "benchmarks.last_chunk", *argv])}
+    meta = run_meta("last_chunk", argv, env=env, num_envs=num_envs, length=length,
+                    remainder=remainder)
     write_results(str(args.get("out", "benchmarks/results")), "last_chunk",
                   {"meta": meta, **res}, markdown(res, meta))
     return 0

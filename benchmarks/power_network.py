@@ -11,13 +11,10 @@ OUT/power_network.json and OUT/power_network.md. Each size is the env's trainer 
 
 from __future__ import annotations
 
-import os
-import platform
-import shlex
 import statistics
 import sys
 
-from benchmarks.output import write_results
+from benchmarks.output import parse_keys, run_meta, write_results
 from benchmarks.worker import interleave, train_program, trainer_for
 
 KEYS = ("env", "physics", "num_envs", "sizes", "rounds", "min_s", "out")
@@ -74,25 +71,16 @@ def markdown(rows: list[dict], meta: dict) -> str:
 
 
 def main(argv: list[str]) -> int:
-    from jaxcsdac.cli import parse_overrides
-
-    args = parse_overrides(argv)
-    unknown = sorted(set(args) - set(KEYS))
-    if unknown:
-        raise SystemExit(f"error: unknown key {unknown[0]!r}; known: {', '.join(KEYS)}")
+    args = parse_keys(argv, KEYS)
     env, physics = str(args.get("env", "ant")), str(args.get("physics", "native"))
     if physics not in ("mjx", "native"):
         raise SystemExit(f"error: physics must be mjx or native, got {physics!r}")
     sizes = check_sizes(args.get("sizes", DEFAULT_SIZES))
     num_envs = int(args.get("num_envs", 128))
-    import jax
-
     rows = measure(env, physics, num_envs, sizes, int(args.get("rounds", 8)),
                    float(args.get("min_s", 60.0)))
-    meta = {"machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
-            "jax": jax.__version__, "env": env, "physics": physics if env == "ant" else "jax",
-            "num_envs": num_envs,
-            "command": shlex.join(["python", "-m", "benchmarks.power_network", *argv])}
+    meta = run_meta("power_network", argv, env=env,
+                    physics=physics if env == "ant" else "jax", num_envs=num_envs)
     write_results(str(args.get("out", "benchmarks/results")), "power_network",
                   {"meta": meta, "rows": rows}, markdown(rows, meta))
     return 0

@@ -2,7 +2,9 @@
 
 import json
 
-from benchmarks.output import write_results
+import pytest
+
+from benchmarks.output import parse_keys, run_meta, write_results
 
 
 def test_write_results(tmp_path, capsys):
@@ -10,3 +12,18 @@ def test_write_results(tmp_path, capsys):
     assert json.loads((tmp_path / "r" / "b.json").read_text())["rows"] == [1]
     assert (tmp_path / "r" / "b.md").read_text() == "| a |\n"
     assert capsys.readouterr().out == "| a |\n"
+
+
+def test_parse_keys_names_an_unknown_key():
+    assert parse_keys(["rounds=2", "out=x"], ("rounds", "out")) == {"rounds": 2, "out": "x"}
+    with pytest.raises(SystemExit, match="unknown key 'batch'; known: rounds, out"):
+        parse_keys(["batch=3"], ("rounds", "out"))
+
+
+def test_run_meta_ends_with_the_command_that_wrote_it():
+    import jax
+
+    meta = run_meta("last_chunk", ["env=cartpole", "out=a b"], env="cartpole")
+    assert list(meta) == ["machine", "jax", "env", "command"]
+    assert meta["jax"] == jax.__version__ and meta["env"] == "cartpole"
+    assert meta["command"] == "python -m benchmarks.last_chunk env=cartpole 'out=a b'"
