@@ -136,6 +136,10 @@ class AgentConfig:
     # 3 sigma above the rate's threshold, so the spread must shrink within the run (at the
     # common rate its log moves ~0.6 in the cart-pole budget)
     power_std_lr_scale: float = 10.0
+    # a floor on pi_L1's std, in unit power levels (1 = the whole dBm range, 104 dB by
+    # default; 0: none). Shrunk far below the mean's distance to the rate's threshold, the
+    # std freezes the mean: PPO's clipped ratio lets it move about a std per update
+    power_std_floor: float = 0.0
 
 
 @struct.dataclass
@@ -326,10 +330,14 @@ class CSDACAgent:
         """pi_L1's Gaussian over the (J,) unit power levels: (mean, log_std), (..., J)."""
         if self.cfg.power_policy == "subcarrier":
             x = self.subcarrier_features(obs1_full, assign)
-            return self.nets.power_policy.apply(params["pi_l1"], x, assign)
-        onehot = jax.nn.one_hot(assign, self.sizes.num_users + 1)
-        x = jnp.concatenate([obs1_full, onehot.reshape(assign.shape[:-1] + (-1,))], -1)
-        return self.nets.power_policy.apply(params["pi_l1"], x)
+            mean, log_std = self.nets.power_policy.apply(params["pi_l1"], x, assign)
+        else:
+            onehot = jax.nn.one_hot(assign, self.sizes.num_users + 1)
+            x = jnp.concatenate([obs1_full, onehot.reshape(assign.shape[:-1] + (-1,))], -1)
+            mean, log_std = self.nets.power_policy.apply(params["pi_l1"], x)
+        if self.cfg.power_std_floor > 0.0:  # a Python branch: without it the program is unchanged
+            log_std = jnp.maximum(log_std, jnp.log(jnp.float32(self.cfg.power_std_floor)))
+        return mean, log_std
 
     def power_value(self, params: dict, obs1_full: jax.Array, assign: jax.Array
                     ) -> jax.Array:

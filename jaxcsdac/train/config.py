@@ -156,6 +156,7 @@ register_specs(AgentConfig, {
     "power_db_cost": Spec(ge=0.0),
     "power_hidden": Spec(ge=1),
     "power_std_lr_scale": Spec(gt=0.0),
+    "power_std_floor": Spec(ge=0.0, lt=1.0),
     "lyapunov_gradient": Spec(choices=("advantage", "reparam")),
     "lyapunov_horizon": Spec(ge=1),
     "lyapunov_target": Spec(choices=("cost", "discounted")),

@@ -285,6 +285,24 @@ def test_unassigned_subcarriers_do_not_count_in_power_log_prob(agent):
     assert bool(jnp.any(dec.logp_l1 != 0.0))
 
 
+@pytest.mark.parametrize("power_policy", ["subcarrier", "joint"])
+def test_power_std_floor_bounds_pi_l1s_spread_and_leaves_its_mean(power_policy):
+    """Below the floor pi_L1's std is the floor (its log-std starts at -3, exp(-3) = 0.05);
+    above it, and for the mean, nothing changes."""
+    o1 = jax.random.normal(jax.random.PRNGKey(1), (64, 23))
+    assign = jax.random.randint(jax.random.PRNGKey(2), (64, 4), 0, SIZES.num_users + 1)
+    plain = CSDACAgent(SIZES, AgentConfig(hidden=(16,), power_policy=power_policy))
+    params = plain.init(jax.random.PRNGKey(0))
+    mean, log_std = plain.power_distribution(params, o1, assign)
+    for floor, want in ((0.2, np.log(0.2)), (0.01, -3.0)):
+        agent = CSDACAgent(SIZES, AgentConfig(hidden=(16,), power_policy=power_policy,
+                                              power_std_floor=floor))
+        m, ls = agent.power_distribution(params, o1, assign)
+        np.testing.assert_allclose(np.asarray(ls), want, rtol=1e-6)
+        np.testing.assert_array_equal(np.asarray(m), np.asarray(mean))
+    np.testing.assert_allclose(np.asarray(log_std), -3.0)
+
+
 def test_cost_critic_form_has_no_delta_term_and_fits_its_target(agent):
     """Contraction form (the default): lambda acts through the batch's advantage only, so the
     loss's gradient does not depend on lambda; Gamma_C(s) >= 0 regresses on target_c."""

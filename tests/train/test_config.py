@@ -31,7 +31,9 @@ from jaxcsdac.train.run import resolve_config
      ({"lambda_signal": "violation_rate", "lyapunov_form": "paper"}, "lambda_signal"),
      ({"violation_budget": 1.0}, "violation_budget"),
      ({"violation_budget": 0.0}, "violation_budget"),
-     ({"power_inversion": True, "power_policy": "joint"}, "power_inversion")],
+     ({"power_inversion": True, "power_policy": "joint"}, "power_inversion"),
+     ({"power_std_floor": -0.01}, "power_std_floor"),
+     ({"power_std_floor": 1.0}, "power_std_floor")],
 )
 def test_bad_value_names_the_key(flat, key):
     with pytest.raises(ConfigError, match=key) as e:
