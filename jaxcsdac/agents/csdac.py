@@ -138,7 +138,8 @@ class AgentConfig:
     power_std_lr_scale: float = 10.0
     # a floor on pi_L1's std, in unit power levels (1 = the whole dBm range, 104 dB by
     # default; 0: none). Shrunk far below the mean's distance to the rate's threshold, the
-    # std freezes the mean: PPO's clipped ratio lets it move about a std per update
+    # std all but freezes the mean: its samples differ by too little power for the
+    # advantage to tell apart, and PPO's clipped ratio keeps each step within about a std
     power_std_floor: float = 0.0
 
 
