@@ -32,6 +32,7 @@ lambda_delay: 0.7
 # the iteration 1.2x faster (benchmarks/NOTES.md)
 power_hidden: [16]
 # pi_L1's log-std (at 10x the common rate) collapsed to about 0.01 dB on every Ant seed and
-# froze the mean wherever it was, up to 2.4x the allocator's power; a floor of 0.0025 unit
-# levels (0.26 dB) keeps it learning: 1.2-1.4x on seeds 27-32 (docs/ant.md)
+# froze the mean wherever it was, up to 3.2x the allocator's power; a floor of 0.0025 unit
+# levels (0.26 dB) keeps it learning: 1.38 ± 0.19x over nine seeds against 1.80 ± 0.67x
+# (docs/ant.md)
 power_std_floor: 0.0025
