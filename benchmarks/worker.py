@@ -161,14 +161,21 @@ def env_program(env_name: str, batch: int, devices: int, steps: int, env_kw: dic
     return Program(label, run, (states, actions), batch * steps, nf, pmap=devices > 1)
 
 
-def trainer_for(env_name: str, batch: int, devices: int, env_kw: dict):
-    from jaxcsdac.train import make_train
+def config_for(env_name: str, batch: int, devices: int, env_kw: dict):
+    """The env's trainer config at ``batch`` envs over ``devices``, with ``env_kw`` on top
+    (validated: a bad key or value raises ConfigError before anything compiles)."""
     from jaxcsdac.train.run import resolve_config
 
     per_device = batch // devices
     flat = {"env": env_name, "num_envs": per_device, "unroll_length": CONTROL_UNROLL,
             "total_env_steps": per_device * CONTROL_UNROLL * 100, "progress": False, **env_kw}
-    return make_train(resolve_config(flat))
+    return resolve_config(flat)
+
+
+def trainer_for(env_name: str, batch: int, devices: int, env_kw: dict):
+    from jaxcsdac.train import make_train
+
+    return make_train(config_for(env_name, batch, devices, env_kw))
 
 
 def rollout_program(trainer, batch: int, devices: int, label: str) -> Program:
