@@ -78,9 +78,24 @@ def common(args: dict) -> tuple[str, str, int, int, float, str]:
             float(args.get("min_s", 60.0)), str(args.get("out", "benchmarks/results")))
 
 
+def report(module: str, argv: list[str], name: str, settings: tuple, key: str, values: list,
+           label: str | None = None, noun: str = "value", meta_extra: dict | None = None
+           ) -> int:
+    """Measures ``values`` of ``key`` under ``settings`` (``common``'s) and writes
+    OUT/NAME.json and .md, with the meta of ``python -m benchmarks.MODULE ARGV``: what
+    this module and its presets share."""
+    env, physics, num_envs, rounds, min_s, out = settings
+    rows = measure(env, physics, num_envs, key, values, rounds, min_s)
+    meta = run_meta(module, argv, env=env, physics=physics if env == "ant" else "jax",
+                    num_envs=num_envs, **(meta_extra or {}))
+    write_results(out, name, {"meta": meta, "rows": rows},
+                  markdown(rows, meta, key, label=label, noun=noun))
+    return 0
+
+
 def main(argv: list[str]) -> int:
     args = parse_keys(argv, KEYS)
-    env, physics, num_envs, rounds, min_s, out = common(args)
+    settings = common(args)  # env, physics and the numbers checked before key and values
     key, values = args.get("key"), args.get("values")
     if not isinstance(key, str) or not key:
         raise SystemExit("error: key must name one trainer config key, e.g. key=num_epochs")
@@ -89,12 +104,8 @@ def main(argv: list[str]) -> int:
                          f"it cannot be A/B'd here ({', '.join(FIXED)})")
     if not isinstance(values, list) or len(values) < 2:
         raise SystemExit(f"error: values needs a list of at least two values, got {values!r}")
-    rows = measure(env, physics, num_envs, key, values, rounds, min_s)
-    meta = run_meta("config_speedup", argv, env=env,
-                    physics=physics if env == "ant" else "jax", num_envs=num_envs, key=key)
-    write_results(out, f"config_speedup_{key}", {"meta": meta, "rows": rows},
-                  markdown(rows, meta, key))
-    return 0
+    return report("config_speedup", argv, f"config_speedup_{key}", settings, key,
+                  values, meta_extra={"key": key})
 
 
 if __name__ == "__main__":

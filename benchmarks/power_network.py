@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import sys
 
-from benchmarks.config_speedup import common, markdown, measure
-from benchmarks.output import parse_keys, run_meta, write_results
+from benchmarks.config_speedup import common, report
+from benchmarks.output import parse_keys
 
 KEYS = ("env", "physics", "num_envs", "sizes", "rounds", "min_s", "out")
 DEFAULT_SIZES = ((32, 32), (16, 16), (16,))
@@ -37,15 +37,10 @@ def check_sizes(sizes) -> tuple[tuple[int, ...], ...]:
 
 def main(argv: list[str]) -> int:
     args = parse_keys(argv, KEYS)
-    env, physics, num_envs, rounds, min_s, out = common(args)
+    settings = common(args)  # physics checked before sizes
     sizes = [list(s) for s in check_sizes(args.get("sizes", DEFAULT_SIZES))]
-    rows = measure(env, physics, num_envs, "power_hidden", sizes, rounds, min_s)
-    meta = run_meta("power_network", argv, env=env,
-                    physics=physics if env == "ant" else "jax", num_envs=num_envs)
-    write_results(out, "power_network", {"meta": meta, "rows": rows},
-                  markdown(rows, meta, "power_hidden", label="power_hidden (pi_L1, V^L1)",
-                           noun="size"))
-    return 0
+    return report("power_network", argv, "power_network", settings, "power_hidden", sizes,
+                  label="power_hidden (pi_L1, V^L1)", noun="size")
 
 
 if __name__ == "__main__":
