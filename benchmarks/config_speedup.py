@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import statistics
 import sys
+from typing import NamedTuple
 
 from benchmarks.output import parse_keys, run_meta, write_results
 from benchmarks.worker import config_for, interleave, train_program
@@ -71,24 +72,32 @@ def markdown(rows: list[dict], meta: dict, key: str, label: str | None = None,
     return "\n".join(lines)
 
 
-def common(args: dict) -> tuple[str, str, int, int, float, str]:
-    """env, physics, num_envs, rounds, min_s, out: the keys both this and its presets read."""
-    return (str(args.get("env", "ant")), check_physics(str(args.get("physics", "native"))),
-            int(args.get("num_envs", 128)), int(args.get("rounds", 8)),
-            float(args.get("min_s", 60.0)), str(args.get("out", "benchmarks/results")))
+class Settings(NamedTuple):
+    """The keys both this module and its presets read."""
+    env: str
+    physics: str
+    num_envs: int
+    rounds: int
+    min_s: float
+    out: str
 
 
-def report(module: str, argv: list[str], name: str, settings: tuple, key: str, values: list,
+def common(args: dict) -> Settings:
+    return Settings(str(args.get("env", "ant")), check_physics(str(args.get("physics", "native"))),
+                    int(args.get("num_envs", 128)), int(args.get("rounds", 8)),
+                    float(args.get("min_s", 60.0)), str(args.get("out", "benchmarks/results")))
+
+
+def report(module: str, argv: list[str], name: str, s: Settings, key: str, values: list,
            label: str | None = None, noun: str = "value", meta_extra: dict | None = None
            ) -> int:
-    """Measures ``values`` of ``key`` under ``settings`` (``common``'s) and writes
-    OUT/NAME.json and .md, with the meta of ``python -m benchmarks.MODULE ARGV``: what
-    this module and its presets share."""
-    env, physics, num_envs, rounds, min_s, out = settings
-    rows = measure(env, physics, num_envs, key, values, rounds, min_s)
-    meta = run_meta(module, argv, env=env, physics=physics if env == "ant" else "jax",
-                    num_envs=num_envs, **(meta_extra or {}))
-    write_results(out, name, {"meta": meta, "rows": rows},
+    """Measures ``values`` of ``key`` under ``s`` and writes OUT/NAME.json and .md, with
+    the meta of ``python -m benchmarks.MODULE ARGV``: what this module and its presets
+    share."""
+    rows = measure(s.env, s.physics, s.num_envs, key, values, s.rounds, s.min_s)
+    meta = run_meta(module, argv, env=s.env, physics=s.physics if s.env == "ant" else "jax",
+                    num_envs=s.num_envs, **(meta_extra or {}))
+    write_results(s.out, name, {"meta": meta, "rows": rows},
                   markdown(rows, meta, key, label=label, noun=noun))
     return 0
 
