@@ -408,6 +408,10 @@ def main(argv: list[str]) -> int:
         plot(report, os.path.join(out, "steps_per_s.png"))
         return 0
     opts = options(argv)
+    if opts["readme"]:
+        from jaxcsdac.report import check_block
+
+        check_block(opts["readme"], "throughput")  # before the suite, not after
     t0 = time.perf_counter()
     workers = run_workers(opts)
     rows = [r for w in workers for r in w["rows"]]

@@ -40,7 +40,7 @@ from jaxcsdac.evaluate import (
     run_recovery,
     summarize,
 )
-from jaxcsdac.report import figure_home, write_block
+from jaxcsdac.report import check_block, figure_home, write_block
 from jaxcsdac.sweep import grid_run
 from jaxcsdac.train.grid import GridConfig, load_grid_point, point_metrics
 from jaxcsdac.train.run import env_defaults, resolve_config
@@ -425,6 +425,8 @@ def run_paper(cfg: PaperConfig) -> dict:
 
 def main(argv: list[str]) -> int:
     cfg = PaperConfig.from_flat(parse_overrides(argv))
+    if cfg.readme:
+        check_block(cfg.readme, cfg.block)  # before hours of training, not after
     results = run_paper(cfg)
     print(markdown(results))
     print(f"written: {os.path.join(cfg.out, 'paper_results.json')}", file=sys.stderr)

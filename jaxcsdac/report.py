@@ -501,12 +501,31 @@ def replace_block(text: str, name: str, body: str) -> str:
     return f"{head}{begin}\n{body}\n{end}{tail}"
 
 
+def check_block(page: str, name: str) -> None:
+    """Refuses, in one line, a page that is missing or lacks block ``results:NAME``.
+
+    Called before any work, so a long run does not end on a page it cannot write.
+    """
+    try:
+        with open(page) as f:
+            replace_block(f.read(), name, "")
+    except OSError as e:
+        raise SystemExit(f"error: page {page!r}: {e.strerror}") from None
+
+
 def write_block(page: str, name: str, body: str) -> None:
-    """Replaces block ``results:NAME`` of the Markdown file ``page`` with ``body``."""
+    """Replaces block ``results:NAME`` of the Markdown file ``page`` with ``body``.
+
+    The page is replaced whole (a temporary file, then a rename), only once the new text
+    exists: missing markers or an interrupted write leave it as it was.
+    """
+    check_block(page, name)
     with open(page) as f:
-        text = f.read()
-    with open(page, "w") as f:
-        f.write(replace_block(text, name, body))
+        text = replace_block(f.read(), name, body)
+    tmp = f"{page}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, page)
 
 
 def main(argv: list[str]) -> int:
@@ -524,6 +543,8 @@ def main(argv: list[str]) -> int:
                                  f"logged: {', '.join(sorted(logged))}")
         plots.compare_curves(curves, argv[1], keys)
         return 0
+    if argv and argv[0] in ("table", "power") and len(argv) >= 4:
+        check_block(argv[1], argv[2])
     if argv and argv[0] == "table" and len(argv) >= 4:
         write_block(argv[1], argv[2], runs_table_markdown(labelled_runs(argv[3:])))
         return 0
@@ -541,6 +562,7 @@ def main(argv: list[str]) -> int:
               file=sys.stderr)
         return 2
     page, name, source = argv
+    check_block(page, name)
     if source.endswith(".md"):  # a table a benchmark wrote
         with open(source) as f:
             body = f.read().strip()

@@ -13,6 +13,15 @@ TINY_TRAIN = {"num_envs": 16, "unroll_length": 16, "update_epochs": 2, "num_mini
               "hidden": [16, 16], "log_every": 2, "progress": False}
 
 
+def test_a_page_without_the_block_is_refused_before_training(tmp_path, monkeypatch):
+    page = tmp_path / "README.md"
+    page.write_text("no block here\n")
+    monkeypatch.setattr("jaxcsdac.paper.run_paper", lambda cfg: pytest.fail("trained"))
+    with pytest.raises(SystemExit, match="markers for 'paper' not found"):
+        main([f"readme={page}", f"out={tmp_path / 'paper'}"])
+    assert page.read_text() == "no block here\n"
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_paper_cartpole_tiny(tmp_path):

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from jaxcsdac.evaluate import EVAL_METRICS
-from jaxcsdac.report import main, run_overrides, run_row
+from jaxcsdac.report import main, run_overrides, run_row, write_block
 from jaxcsdac.train.run import resolve_config
 from jaxcsdac.train.run_folder import RunFolder
 
@@ -121,8 +121,30 @@ def test_a_grid_of_several_weights_is_refused(tmp_path):
 
 
 def test_a_missing_run_folder_is_one_line(tmp_path):
+    page = tmp_path / "README.md"
+    page.write_text("<!-- BEGIN results:t -->\n<!-- END results:t -->\n")
     with pytest.raises(SystemExit, match="not a run folder"):
-        main(["table", str(tmp_path / "README.md"), "t", f"x={tmp_path / 'nothing'}"])
+        main(["table", str(page), "t", f"x={tmp_path / 'nothing'}"])
+
+
+def test_a_page_without_the_block_is_refused_first_and_left_as_it_was(tmp_path):
+    """Missing markers once truncated the page: the write opened it before the check."""
+    page = tmp_path / "page.md"
+    page.write_text("keep me\n<!-- BEGIN results:other -->\nold\n<!-- END results:other -->\n")
+    before = page.read_text()
+    for cmd in ("table", "power"):  # refused before the (missing) run is even read
+        with pytest.raises(SystemExit, match="markers for 't' not found"):
+            main([cmd, str(page), "t", f"x={tmp_path / 'nothing'}"])
+    with pytest.raises(SystemExit, match="markers for 't' not found"):
+        main([str(page), "t", str(tmp_path / "nothing")])
+    with pytest.raises(SystemExit, match="markers for 't' not found"):
+        write_block(str(page), "t", "new")
+    assert page.read_text() == before and [p.name for p in tmp_path.iterdir()] == ["page.md"]
+    with pytest.raises(SystemExit, match="page .*missing.md.*No such file"):
+        main(["table", str(tmp_path / "missing.md"), "t", f"x={tmp_path / 'nothing'}"])
+    write_block(str(page), "other", "new")
+    assert page.read_text() == before.replace("\nold\n", "\nnew\n")
+    assert [p.name for p in tmp_path.iterdir()] == ["page.md"]  # no temporary file left
 
 
 def test_labels_split_at_the_last_equals_sign():

@@ -92,6 +92,17 @@ def test_a_bad_brax_epochs_is_refused_before_any_worker(value):
         options([f"brax_epochs={value}"])
 
 
+def test_a_readme_page_without_the_block_is_refused_before_any_worker(tmp_path, monkeypatch):
+    from benchmarks import run
+
+    page = tmp_path / "throughput.md"
+    page.write_text("no block here\n")
+    monkeypatch.setattr(run, "run_workers", lambda opts: pytest.fail("a worker started"))
+    with pytest.raises(SystemExit, match="markers for 'throughput' not found"):
+        run.main([f"readme={page}", f"out={tmp_path / 'results'}"])
+    assert page.read_text() == "no block here\n"
+
+
 def test_brax_epochs_is_accepted_and_kept():
     from benchmarks.run import options
 
