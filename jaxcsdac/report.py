@@ -501,16 +501,20 @@ def replace_block(text: str, name: str, body: str) -> str:
     return f"{head}{begin}\n{body}\n{end}{tail}"
 
 
+def _read_page(page: str) -> str:
+    try:
+        with open(page) as f:
+            return f.read()
+    except OSError as e:
+        raise SystemExit(f"error: page {page!r}: {e.strerror}") from None
+
+
 def check_block(page: str, name: str) -> None:
     """Refuses, in one line, a page that is missing or lacks block ``results:NAME``.
 
     Called before any work, so a long run does not end on a page it cannot write.
     """
-    try:
-        with open(page) as f:
-            replace_block(f.read(), name, "")
-    except OSError as e:
-        raise SystemExit(f"error: page {page!r}: {e.strerror}") from None
+    replace_block(_read_page(page), name, "")
 
 
 def write_block(page: str, name: str, body: str) -> None:
@@ -519,9 +523,7 @@ def write_block(page: str, name: str, body: str) -> None:
     The page is replaced whole (a temporary file, then a rename), only once the new text
     exists: missing markers or an interrupted write leave it as it was.
     """
-    check_block(page, name)
-    with open(page) as f:
-        text = replace_block(f.read(), name, body)
+    text = replace_block(_read_page(page), name, body)
     tmp = f"{page}.tmp{os.getpid()}"
     with open(tmp, "w") as f:
         f.write(text)
@@ -544,12 +546,9 @@ def main(argv: list[str]) -> int:
         plots.compare_curves(curves, argv[1], keys)
         return 0
     if argv and argv[0] in ("table", "power") and len(argv) >= 4:
-        check_block(argv[1], argv[2])
-    if argv and argv[0] == "table" and len(argv) >= 4:
-        write_block(argv[1], argv[2], runs_table_markdown(labelled_runs(argv[3:])))
-        return 0
-    if argv and argv[0] == "power" and len(argv) >= 4:
-        write_block(argv[1], argv[2], power_table_markdown(labelled_runs(argv[3:])))
+        check_block(argv[1], argv[2])  # before the runs are read
+        table = runs_table_markdown if argv[0] == "table" else power_table_markdown
+        write_block(argv[1], argv[2], table(labelled_runs(argv[3:])))
         return 0
     if argv and argv[0] == "keys" and len(argv) == 2:
         write_block(argv[1], "config-keys", config_keys_markdown())
