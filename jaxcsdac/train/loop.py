@@ -364,13 +364,16 @@ class Trainer:
         if active is None:
             return jax.lax.scan(lambda s, _: self.iteration(s), ts, None,
                                 length=num_iterations)
-        shapes = jax.eval_shape(self.iteration, ts)[1]
+        # One jit object for both uses: eval_shape traces the iteration once and the loop's
+        # body reuses that trace (tracing it twice doubled the chunk's tracing time).
+        iteration = jax.jit(self.iteration)
+        shapes = jax.eval_shape(iteration, ts)[1]
         stacked = jax.tree.map(lambda x: jnp.zeros((num_iterations, *x.shape), x.dtype),
                                shapes)
 
         def body(i, carry):
             s, out = carry
-            s, metrics = self.iteration(s)
+            s, metrics = iteration(s)
             return s, jax.tree.map(lambda o, m: o.at[i].set(m), out, metrics)
 
         return jax.lax.fori_loop(0, jnp.minimum(active, num_iterations), body, (ts, stacked))

@@ -11,6 +11,8 @@ import time
 from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import yaml
 from tqdm import tqdm
 
@@ -60,6 +62,13 @@ class Progress:
         self.bar.close()
 
 
+def placed_as_fresh(ts: TrainState) -> TrainState:
+    """A restored state on the default device, uncommitted as a fresh ``init``'s output is:
+    orbax restores committed arrays, and a committed state lowers another chunk program
+    (with explicit shardings), which a resumed run then compiled a second time."""
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), ts)
+
+
 def train_run(cfg: TrainConfig,
               progress_fn: Callable[[list[dict]], None] | None = None) -> dict:
     """Trains ``cfg`` into its run folder; returns {"run_dir", "trainer", "state"}.
@@ -73,7 +82,8 @@ def train_run(cfg: TrainConfig,
     log = MetricsLog(folder.path)
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(cfg.seed))
     if cfg.resume:
-        step, ts, _ = ckpt.restore_latest(ts)
+        step, restored, _ = ckpt.restore_latest(ts)
+        ts = placed_as_fresh(restored)
         log.truncate(step)
     elif os.path.exists(log.path):
         os.remove(log.path)

@@ -19,7 +19,9 @@ from jaxcsdac.envs import make_env
 from jaxcsdac.evaluate import main as evaluate_main
 from jaxcsdac.evaluate import run_episodes
 from jaxcsdac.train.__main__ import main as train_main
-from jaxcsdac.train.run import resolve_config, train_run
+from jaxcsdac.train.checkpoint import Checkpoints
+from jaxcsdac.train.loop import make_train
+from jaxcsdac.train.run import placed_as_fresh, resolve_config, train_run
 from jaxcsdac.train.run_folder import RunFolder
 
 
@@ -47,6 +49,26 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert os.path.exists(os.path.join(part, "config.yaml"))
     assert any(n.startswith("events") for n in os.listdir(os.path.join(part, "tensorboard")))
+
+
+def test_a_resumed_state_lowers_the_fresh_runs_program(tmp_path):
+    """orbax restores committed arrays; placed as a fresh ``init``'s output (uncommitted),
+    a resumed run lowers (and compiles) the fresh run's chunk program, not a second one.
+    The arguments' shardings are what differed, so any program over the state shows it; a
+    cheap one stands in for the chunk's here. The values are the checkpoint's."""
+    trainer = make_train(resolve_config(TINY))
+    fresh = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    ckpt = Checkpoints(str(tmp_path / "checkpoints"), keep=1)
+    ckpt.save(0, fresh, {"iteration": 0})
+    _, restored, _ = ckpt.restore_latest(fresh)
+    ckpt.close()
+    placed = placed_as_fresh(restored)
+    program = jax.jit(lambda ts: jax.tree.map(lambda x: x + 1, ts))
+    assert program.lower(restored).as_text() != program.lower(fresh).as_text()
+    assert program.lower(placed).as_text() == program.lower(fresh).as_text()
+    for a, b in zip(jax.tree.leaves(placed), jax.tree.leaves(fresh), strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_resume_with_changed_config_is_refused(tmp_path):
