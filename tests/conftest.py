@@ -2,6 +2,8 @@ import os
 import shutil
 import tempfile
 
+from support import TEST_TIER_FLAGS
+
 # Tests compare float32 JAX against float64 references; keep JAX on CPU and quiet.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # One compile per program for the whole session: many tests build the same tiny trainer,
@@ -19,14 +21,19 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 
 def pytest_configure(config):
-    """Both tiers compile many small programs and run each briefly: LLVM's optimizations are
-    turned off (about half the compile time; the same operations, XLA's own graph passes and
-    fusion still run; every test compares programs built under the same flags, which the
-    CLI tests' subprocesses and the benchmarks' workers inherit). No test asserts a time, so
-    the slower code costs nothing a test reads. Runs before any test module imports JAX."""
+    """Both tiers compile many small programs and run each briefly, so both flags trade run
+    time for compile time: LLVM's optimizations off (about half the compile time; the same
+    operations, XLA's own graph passes and fusion still run), and XLA:CPU's older
+    elemental emitters instead of its MLIR fusion emitters (a TINY chunk program's backend
+    compile 23 -> 10-16 s). Every test compares programs built under the same flags, which
+    the CLI tests' subprocesses and the benchmarks' workers inherit; no test asserts a
+    time. A flag the caller set in XLA_FLAGS is left as it is. Runs before any test module
+    imports JAX."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_backend_optimization_level" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
+    for flag in TEST_TIER_FLAGS:
+        if flag.split("=")[0] not in flags:
+            flags = f"{flags} {flag}".strip()
+    os.environ["XLA_FLAGS"] = flags
 
 
 def pytest_unconfigure(config):

@@ -143,7 +143,9 @@ def test_held_input_is_the_sample_or_pi_l0s_mean():
     _, _, b = decisions(mean, params)
     np.testing.assert_array_equal(np.asarray(a.u_hold), np.asarray(a.u_raw))
     np.testing.assert_array_equal(np.asarray(b.u_raw), np.asarray(a.u_raw))
-    np.testing.assert_array_equal(np.asarray(b.logp_l0), np.asarray(a.logp_l0))
+    # Two configs are two programs: XLA may fuse the log-prob's sum differently (an ulp).
+    np.testing.assert_allclose(np.asarray(b.logp_l0), np.asarray(a.logp_l0), rtol=1e-6,
+                               atol=1e-6)
     mu, _ = mean.nets.control_policy.apply(params["pi_l0"], mean._control_input(o0, b.beta))
     # The same mean in another program (the vmapped act vs one apply): float32 rounding
     # differs between CPUs' kernels by an ulp of the net's O(1) activations.

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from support import TINY, Killed, environ_without_xla_flag, kill_after
+from support import TEST_TIER_FLAGS, TINY, Killed, environ_without_xla_flag, kill_after
 
 import jaxcsdac.train.host_loop
 from jaxcsdac.cli import run_cli
@@ -82,10 +82,21 @@ def test_resume_with_changed_config_is_refused(tmp_path):
 
 def cli_env(optimized: bool = False) -> dict:
     """The CLI's environment: this session's, or (``optimized``) without the test tiers'
-    ``--xla_backend_optimization_level=0`` (tests/conftest.py), for the tests whose time
-    goes into running thousands of iterations rather than compiling them."""
-    env = environ_without_xla_flag("xla_backend_optimization_level") if optimized else os.environ
+    compile-time flags (tests/conftest.py), for the tests whose time goes into running
+    thousands of iterations rather than compiling them."""
+    names = [flag.split("=")[0].lstrip("-") for flag in TEST_TIER_FLAGS]
+    env = environ_without_xla_flag(*names) if optimized else os.environ
     return {**env, "JAX_PLATFORMS": "cpu"}
+
+
+def test_the_tiers_flags_are_set_and_the_optimized_cli_runs_without_them():
+    """tests/conftest.py sets the compile-time flags for this session (and its subprocesses);
+    the CLI tests that time training drop them, and keep every other flag."""
+    names = {flag.split("=")[0] for flag in TEST_TIER_FLAGS}
+    session = os.environ["XLA_FLAGS"].split()
+    assert names <= {f.split("=")[0] for f in session}
+    optimized = cli_env(optimized=True)["XLA_FLAGS"].split()
+    assert optimized == [f for f in session if f.split("=")[0] not in names]
 
 
 def cli(*args, module="jaxcsdac.train", timeout=120, optimized=False):
