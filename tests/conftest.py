@@ -2,7 +2,7 @@ import os
 import shutil
 import tempfile
 
-from support import TEST_TIER_FLAGS
+from support import TEST_TIER_FLAG_NAMES, TEST_TIER_FLAGS
 
 # Tests compare float32 JAX against float64 references; keep JAX on CPU and quiet.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -30,8 +30,8 @@ def pytest_configure(config):
     time. A flag the caller set in XLA_FLAGS is left as it is. Runs before any test module
     imports JAX."""
     flags = os.environ.get("XLA_FLAGS", "")
-    for flag in TEST_TIER_FLAGS:
-        if flag.split("=")[0] not in flags:
+    for flag, name in zip(TEST_TIER_FLAGS, TEST_TIER_FLAG_NAMES, strict=True):
+        if name not in flags:
             flags = f"{flags} {flag}".strip()
     os.environ["XLA_FLAGS"] = flags
 

@@ -8,6 +8,7 @@ import os
 # XLA flags of both test tiers, for compile time (tests/conftest.py); the CLI tests that time
 # thousands of iterations run without them (tests/train/test_run.py's cli_env).
 TEST_TIER_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+TEST_TIER_FLAG_NAMES = tuple(flag.split("=")[0] for flag in TEST_TIER_FLAGS)
 
 TINY = dict(env="cartpole", num_envs=16, unroll_length=16, total_env_steps=16 * 16 * 4,
             update_epochs=2, num_minibatches=2, hidden=[16, 16], log_every=2,

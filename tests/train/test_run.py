@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from support import TEST_TIER_FLAGS, TINY, Killed, environ_without_xla_flag, kill_after
+from support import TEST_TIER_FLAG_NAMES, TINY, Killed, environ_without_xla_flag, kill_after
 
 import jaxcsdac.train.host_loop
 from jaxcsdac.cli import run_cli
@@ -84,19 +84,17 @@ def cli_env(optimized: bool = False) -> dict:
     """The CLI's environment: this session's, or (``optimized``) without the test tiers'
     compile-time flags (tests/conftest.py), for the tests whose time goes into running
     thousands of iterations rather than compiling them."""
-    names = [flag.split("=")[0].lstrip("-") for flag in TEST_TIER_FLAGS]
-    env = environ_without_xla_flag(*names) if optimized else os.environ
+    env = environ_without_xla_flag(*TEST_TIER_FLAG_NAMES) if optimized else os.environ
     return {**env, "JAX_PLATFORMS": "cpu"}
 
 
 def test_the_tiers_flags_are_set_and_the_optimized_cli_runs_without_them():
     """tests/conftest.py sets the compile-time flags for this session (and its subprocesses);
     the CLI tests that time training drop them, and keep every other flag."""
-    names = {flag.split("=")[0] for flag in TEST_TIER_FLAGS}
     session = os.environ["XLA_FLAGS"].split()
-    assert names <= {f.split("=")[0] for f in session}
+    assert set(TEST_TIER_FLAG_NAMES) <= {f.split("=")[0] for f in session}
     optimized = cli_env(optimized=True)["XLA_FLAGS"].split()
-    assert optimized == [f for f in session if f.split("=")[0] not in names]
+    assert optimized == [f for f in session if f.split("=")[0] not in TEST_TIER_FLAG_NAMES]
 
 
 def cli(*args, module="jaxcsdac.train", timeout=120, optimized=False):
