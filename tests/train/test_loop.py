@@ -20,7 +20,19 @@ def trainer():
 
 @pytest.fixture(scope="module")
 def run(trainer):
+    """A plain scan of n iterations (``Trainer.run`` without ``active``): the reference."""
     return jax.jit(trainer.run, static_argnums=1)
+
+
+@pytest.fixture(scope="module")
+def chunk(trainer):
+    """The 2-iteration chunk program ``train_run`` compiles for TINY (``active`` counts)."""
+    return jax.jit(trainer.run, static_argnums=1)
+
+
+@pytest.fixture(scope="module")
+def program(chunk):
+    return fixed_chunks(lambda s, active: chunk(s, 2, active), 2)
 
 
 def assert_trees_equal(a, b):
@@ -28,49 +40,51 @@ def assert_trees_equal(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def concat(*metrics):
+    return jax.tree.map(lambda *m: np.concatenate(m), *metrics)
+
+
 @pytest.mark.timeout(600)
-def test_same_seed_identical_and_chunking_does_not_change_numbers(trainer, run):
+def test_same_seed_identical_and_chunking_does_not_change_numbers(trainer, run, program):
+    """The same seed twice gives the same numbers; 4 iterations as two chunks of the run's
+    program equal one plain 4-iteration scan, state and metrics; another seed differs."""
     s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     end_a, full_a = run(s0, 4)
     end_b, full_b = run(s0, 4)
     assert_trees_equal(full_a, full_b)
-    s, m1 = run(s0, 2)
-    s, m2 = run(s, 2)
-    chunked = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), m1, m2)
-    assert_trees_equal(full_a, chunked)
-    assert_trees_equal(end_a.params, s.params)
+    s, m1 = program(2)(s0)
+    s, m2 = program(2)(s)
+    assert_trees_equal(full_a, concat(m1, m2))
+    assert_trees_equal(end_a, s)
     assert int(s.iteration) == 4 and int(full_a["env_steps"][-1]) == 4 * 256
-    # a different seed gives different numbers
     _, other = run(jax.jit(trainer.init)(jax.random.PRNGKey(1)), 4)
     assert not np.array_equal(np.asarray(other["loss_v0"]), np.asarray(full_a["loss_v0"]))
 
 
 @pytest.mark.timeout(600)
-def test_second_chunk_call_does_not_recompile(trainer, run):
+def test_second_chunk_call_does_not_recompile(trainer, chunk, program):
     s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    s, _ = run(s0, 2)
-    before = run._cache_size()
-    s, _ = run(s, 2)
-    s, _ = run(s, 2)
-    assert run._cache_size() == before  # carry types (weak types, shapes) are stable
+    s, _ = program(2)(s0)
+    before = chunk._cache_size()
+    s, _ = program(2)(s)
+    s, _ = program(1)(s)
+    assert chunk._cache_size() == before == 1  # carry types (weak types, shapes) are stable
 
 
 @pytest.mark.timeout(600)
-def test_a_shorter_last_chunk_runs_in_the_same_program(trainer, run):
+def test_a_shorter_last_chunk_runs_in_the_same_program(trainer, run, chunk, program):
     """``Trainer.run``'s ``active``: 2, 1 and 1 iterations of one 2-iteration program (the
     one ``train_run`` compiles for TINY) equal 4 plain iterations; the skipped ones leave
     the state alone and give zero metrics; the program is compiled once (a run of 5
     iterations logged every 3 used to compile two)."""
     s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     end, full = run(s0, 4)
-    chunk = jax.jit(trainer.run, static_argnums=1)
-    program = fixed_chunks(lambda s, active: chunk(s, 2, active), 2)
     s, m1 = program(2)(s0)
     s, m2 = program(1)(s)
     s, m3 = program(1)(s)
     assert chunk._cache_size() == 1
     assert int(s.iteration) == 4 and m1["loss_v0"].shape == (2,) and m2["loss_v0"].shape == (1,)
-    assert_trees_equal(full, jax.tree.map(lambda *m: np.concatenate(m), m1, m2, m3))
+    assert_trees_equal(full, concat(m1, m2, m3))
     assert_trees_equal(end, s)
     _, raw = chunk(s0, 2, np.int32(1))  # the host keeps the first n rows; the rest are 0
     assert float(np.abs(np.asarray(raw["loss_v0"][1:])).max()) == 0.0
