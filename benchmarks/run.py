@@ -330,10 +330,9 @@ def markdown(report: dict) -> str:
 
 
 def plot(report: dict, path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from jaxcsdac.plots import save_figure  # sets matplotlib's Agg backend first
 
     envs = sorted({r["env"] for r in report["rows"]})
     fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(6 * max(1, len(envs)), 4.5),
@@ -367,9 +366,7 @@ def plot(report: dict, path: str) -> None:
         ax.set_title(env)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def readme_block(md: str) -> str:

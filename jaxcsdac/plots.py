@@ -14,6 +14,13 @@ import numpy as np  # noqa: E402
 STATE_LABELS = {"cartpole": ["x (m)", "x_dot (m/s)", "theta (rad)", "theta_dot (rad/s)"]}
 
 
+def save_figure(fig, path: str) -> None:
+    """Lays out, writes (PNG, 110 dpi: every figure of the docs) and closes ``fig``."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def learning_curves(rows: list[dict], path: str, keys=None) -> None:
     keys = keys or ["return", "updates_per_episode", "power_w", "violations", "lambda",
                     "delivery_ratio"]
@@ -25,9 +32,7 @@ def learning_curves(rows: list[dict], path: str, keys=None) -> None:
         ax.set_ylabel(k, fontsize=8)
         ax.grid(alpha=0.3)
     np.atleast_1d(axes)[-1].set_xlabel("environment steps")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def compare_curves(runs: dict[str, list[dict]], path: str, keys=None) -> None:
@@ -45,9 +50,7 @@ def compare_curves(runs: dict[str, list[dict]], path: str, keys=None) -> None:
             ax.grid(alpha=0.3)
     np.atleast_1d(axes)[0].legend(fontsize=8)
     np.atleast_1d(axes)[-1].set_xlabel("environment steps")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def episode_figures(trace: dict, env, out_dir: str, episode: int = 0) -> None:
@@ -64,9 +67,7 @@ def episode_figures(trace: dict, env, out_dir: str, episode: int = 0) -> None:
         ax.grid(alpha=0.3)
     np.atleast_1d(axes)[-1].set_xlabel("time (s)")
     fig.suptitle("state response")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "state_response.png"), dpi=110)
-    plt.close(fig)
+    save_figure(fig, os.path.join(out_dir, "state_response.png"))
 
     u = trace["u_applied"][episode][alive]
     beta = trace["beta"][episode][alive]
@@ -78,9 +79,7 @@ def episode_figures(trace: dict, env, out_dir: str, episode: int = 0) -> None:
     a2.set_ylabel("beta (updates)")
     a2.set_xlabel("time (s)")
     a2.set_title(f"{int(beta.sum())} updates", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "input_and_updates.png"), dpi=110)
-    plt.close(fig)
+    save_figure(fig, os.path.join(out_dir, "input_and_updates.png"))
 
     fig, ax = plt.subplots(figsize=(7, 3))
     ax.semilogy(t, np.maximum(trace["tx_power"][episode][alive], 1e-12), label="sum a p")
@@ -89,9 +88,7 @@ def episode_figures(trace: dict, env, out_dir: str, episode: int = 0) -> None:
     ax.set_xlabel("time (s)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "downlink_power.png"), dpi=110)
-    plt.close(fig)
+    save_figure(fig, os.path.join(out_dir, "downlink_power.png"))
 
 
 def power_against_need(trace: dict, num_urllc: int, path: str) -> None:
@@ -121,9 +118,7 @@ def power_against_need(trace: dict, num_urllc: int, path: str) -> None:
     ax.set_ylabel("power on its sub-carrier (dBm)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def recovery_figure(trace: dict, env, path: str, shown: int = 16) -> None:
@@ -140,9 +135,7 @@ def recovery_figure(trace: dict, env, path: str, shown: int = 16) -> None:
     ax.set_ylabel("C(s) (> 0: outside the bound)")
     ax.set_title(f"recovery from displaced starts ({len(c)} episodes)", fontsize=9)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def pareto_front(grid_rows: list[dict], front: list[dict], path: str) -> None:
@@ -175,9 +168,7 @@ def pareto_front(grid_rows: list[dict], front: list[dict], path: str) -> None:
     ax.set_ylabel("mean radiated downlink power (W)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def power_qos_front(grid_rows: list[dict], path: str) -> None:
@@ -220,9 +211,7 @@ def power_qos_front(grid_rows: list[dict], path: str) -> None:
     ax.set_ylabel("eMBB QoS ratio")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def method_bars(methods: dict[str, dict], keys, path: str) -> None:
@@ -236,6 +225,4 @@ def method_bars(methods: dict[str, dict], keys, path: str) -> None:
         ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)
         ax.set_title(k, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
