@@ -332,7 +332,7 @@ def markdown(report: dict) -> str:
 def plot(report: dict, path: str) -> None:
     import matplotlib.pyplot as plt
 
-    from jaxcsdac.plots import save_figure  # sets matplotlib's Agg backend first
+    from jaxcsdac.plots import save_figure  # selects Agg, before the first figure below
 
     envs = sorted({r["env"] for r in report["rows"]})
     fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(6 * max(1, len(envs)), 4.5),
